@@ -1,0 +1,95 @@
+"""Unit-quaternion helpers in the paper's notation: vec4 = (w, x, y, z), Hamilton product.
+
+``hamiplus4(a) @ vec4(b) == vec4(a * b)`` and ``haminus4(b) @ vec4(a) == vec4(a * b)``;
+``C4`` is the conjugation matrix. All functions take and return plain numpy arrays.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+C4 = np.diag([1.0, -1.0, -1.0, -1.0])
+
+
+def hamiplus4(a: np.ndarray) -> np.ndarray:
+    w, x, y, z = a
+    return np.array([[w, -x, -y, -z],
+                     [x, w, -z, y],
+                     [y, z, w, -x],
+                     [z, -y, x, w]])
+
+
+def haminus4(b: np.ndarray) -> np.ndarray:
+    w, x, y, z = b
+    return np.array([[w, -x, -y, -z],
+                     [x, w, z, -y],
+                     [y, -z, w, x],
+                     [z, y, -x, w]])
+
+
+def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b."""
+    return hamiplus4(a) @ b
+
+
+def conj(a: np.ndarray) -> np.ndarray:
+    return a * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def normalize(a: np.ndarray) -> np.ndarray:
+    return a / np.linalg.norm(a)
+
+
+def from_matrix(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * np.sqrt(1.0 + m00 - m11 - m22)
+        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+    elif m11 > m22:
+        s = 2.0 * np.sqrt(1.0 + m11 - m00 - m22)
+        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + m22 - m00 - m11)
+        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0.0 else -q
+
+
+def to_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def from_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float)
+    axis = axis / np.linalg.norm(axis)
+    return np.concatenate(([np.cos(angle / 2.0)], np.sin(angle / 2.0) * axis))
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle (rad, in [0, pi]) between the orientations a and b (sign-invariant)."""
+    c = abs(float(np.dot(a, b))) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return 2.0 * float(np.arccos(min(1.0, c)))
+
+
+def switching_error(r: np.ndarray, r_d: np.ndarray) -> tuple[np.ndarray, float]:
+    """The paper's switching rotation error r~ = r* r_d -/+ 1 and the sign used (-1 or +1).
+
+    Picks the closer of r and -r so the controller never unwinds (Sec. IV-A.4).
+    """
+    e = mul(conj(r), r_d)
+    minus = e - np.array([1.0, 0.0, 0.0, 0.0])
+    plus = e + np.array([1.0, 0.0, 0.0, 0.0])
+    if np.dot(minus, minus) < np.dot(plus, plus):
+        return minus, -1.0
+    return plus, 1.0
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
