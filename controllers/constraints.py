@@ -1,0 +1,323 @@
+"""Vector-field-inequality (VFI) constraint rows, paper Eqs. (2)-(5), and joint limits.
+
+For a distance-like function h(q, t) (signed distance for planes, squared distance D = d**2
+otherwise) with ``h_dot = J_h qdot + zeta``:
+
+- restricted zone (stay out, h >= h_safe):  ``-J_h qdot <= eta_d (h - h_safe) + zeta_safe``
+- safe zone       (stay in,  h <= h_safe):  `` J_h qdot <= eta_d (h_safe - h) - zeta_safe``
+
+with ``zeta_safe = zeta - h_safe_dot``. Every row is divided by a positive scale (2*max(d, d_safe)
+for squared distances) so that all rows are in distance-rate units (m/s), which makes the rows
+comparable, conditions the QP and makes "violation" mean the same thing for every row. Dividing an
+inequality by a positive number does not change it.
+
+Features are either attached to a robot (their motion enters through that robot's joints, so a
+primitive on another robot couples both robots in the centralized QP) or move on their own
+(``velocity`` / ``omega``: their motion enters through the residual zeta).
+Each constraint writes its rows into preallocated arrays; nothing is allocated per row beyond
+small temporaries.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from . import geometry
+
+RESTRICTED = "restricted"
+SAFE = "safe"
+
+
+# --------------------------------------------------------------------------- features
+@dataclass
+class RobotPoint:
+    """The origin of a robot frame: ``frame`` is 'tip' (tool tip) or 'shaft' (distal shaft end)."""
+
+    robot: int
+    frame: str = "tip"
+
+
+@dataclass
+class RobotShaft:
+    """A robot's tool shaft: the segment shaft_p + s*shaft_u, s in [-shaft_length, 0]."""
+
+    robot: int
+
+
+@dataclass
+class WorldPoint:
+    """A point that moves on its own (a tracked organ point, an entry point)."""
+
+    position: np.ndarray
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        self.position = np.asarray(self.position, dtype=float).reshape(3)
+        self.velocity = np.asarray(self.velocity, dtype=float).reshape(3)
+
+
+@dataclass
+class WorldLine:
+    """A line (segment for s in [lo, hi]) through ``point`` along unit ``direction``; it may
+    translate (``velocity`` of the point) and rotate (``omega``)."""
+
+    point: np.ndarray
+    direction: np.ndarray
+    lo: float = -1.0
+    hi: float = 1.0
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    omega: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        self.point = np.asarray(self.point, dtype=float).reshape(3)
+        d = np.asarray(self.direction, dtype=float).reshape(3)
+        self.direction = d / np.linalg.norm(d)
+        self.velocity = np.asarray(self.velocity, dtype=float).reshape(3)
+        self.omega = np.asarray(self.omega, dtype=float).reshape(3)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross costs several microseconds on 3-vectors; this is the same thing, cheaper.
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+# --------------------------------------------------------------------------- base class
+class Constraint:
+    """Base class: ``rows`` inequality rows ``W qdot <= w`` over the robots in ``robots``."""
+
+    kind = "constraint"
+    rows = 1
+
+    def __init__(self, name: str, zone: str, d_safe: float, eta_d: float):
+        if zone not in (RESTRICTED, SAFE):
+            raise ValueError(f"{name}: zone must be 'restricted' or 'safe', not {zone!r}")
+        if not (np.isfinite(d_safe) and d_safe >= 0.0 and np.isfinite(eta_d) and eta_d >= 0.0):
+            raise ValueError(f"{name}: d_safe and eta_d must be finite and >= 0")
+        self.name = name
+        self.zone = zone
+        self.d_safe = float(d_safe)
+        self.d_safe_rate = 0.0
+        self.eta_d = float(eta_d)
+        self.names = [name]
+        self.cols: list[slice] = []
+
+    robots: tuple[int, ...] = ()
+
+    def bind(self, cols: Sequence[slice]) -> None:
+        """Called once by the QP with each robot's column slice."""
+        self.cols = list(cols)
+
+    def evaluate(self, kins, W: np.ndarray, w: np.ndarray, dist: np.ndarray) -> None:
+        """Fill ``W`` (rows x n_total, zeroed outside this constraint's robots), ``w`` and the
+        reported distance ``dist`` (m) at the kinematic state ``kins``."""
+        raise NotImplementedError
+
+    def _scalar_row(self, h: float, h_safe: float, zeta: float, scale: float,
+                    W: np.ndarray, w: np.ndarray) -> None:
+        """Finish one row whose J_h has been written into W[0] (unscaled)."""
+        zeta_safe = zeta - self.d_safe_rate_h(h_safe)
+        if self.zone == RESTRICTED:
+            W[0] *= -1.0 / scale
+            w[0] = (self.eta_d * (h - h_safe) + zeta_safe) / scale
+        else:
+            W[0] *= 1.0 / scale
+            w[0] = (self.eta_d * (h_safe - h) - zeta_safe) / scale
+
+    def d_safe_rate_h(self, h_safe: float) -> float:
+        return 0.0 if self.d_safe_rate == 0.0 else 2.0 * self.d_safe * self.d_safe_rate
+
+
+def _point(kins, feat):
+    """Value, frame Jacobian of a robot point feature."""
+    k = kins[feat.robot]
+    if feat.frame == "tip":
+        return k.t, k.J6
+    return k.shaft_p, k.J6_shaft
+
+
+# --------------------------------------------------------------------------- point-plane
+class PointPlane(Constraint):
+    """A robot point against one or more planes {x : n.x = c} (signed distance d = n.x - c).
+
+    Restricted zone (the default): the point stays on the side the normal points to, at least
+    d_safe away. A cuboid is six such planes with inward normals. Planes may translate with
+    ``plane_velocity`` (residual zeta = -n . v).
+    """
+
+    kind = "point_plane"
+
+    def __init__(self, name: str, point: RobotPoint, normals, offsets, plane_names=None,
+                 zone: str = RESTRICTED, d_safe: float = 0.0, eta_d: float = 1.0):
+        super().__init__(name, zone, d_safe, eta_d)
+        N = np.atleast_2d(np.asarray(normals, dtype=float))
+        if N.shape[1] != 3:
+            raise ValueError(f"{name}: normals must be (k, 3)")
+        norms = np.linalg.norm(N, axis=1)
+        if np.any(norms < 1e-12) or not np.all(np.isfinite(N)):
+            raise ValueError(f"{name}: plane normals must be finite and non-zero")
+        self.N = N / norms[:, None]
+        self.c = np.asarray(offsets, dtype=float).reshape(len(self.N))
+        self.rows = len(self.N)
+        self.point = point
+        self.robots = (point.robot,)
+        self.plane_velocity = np.zeros((self.rows, 3))
+        if plane_names is None:
+            plane_names = [f"{i}" for i in range(self.rows)]
+        self.names = [f"{name}/{p}" for p in plane_names]
+
+    def evaluate(self, kins, W, w, dist):
+        x, J6 = _point(kins, self.point)
+        d = self.N @ x - self.c
+        dist[:] = d
+        zeta = -np.einsum("ij,ij->i", self.N, self.plane_velocity) if self.plane_velocity.any() else 0.0
+        Jd = self.N @ J6[:3]
+        cols = self.cols[self.point.robot]
+        if self.zone == RESTRICTED:
+            W[:, cols] = -Jd
+            w[:] = self.eta_d * (d - self.d_safe) + zeta - self.d_safe_rate
+        else:
+            W[:, cols] = Jd
+            w[:] = self.eta_d * (self.d_safe - d) - (zeta - self.d_safe_rate)
+
+
+# --------------------------------------------------------------------------- squared distances
+class PointPoint(Constraint):
+    """Robot point a vs point b (robot-attached or moving on its own); squared distance."""
+
+    kind = "point_point"
+
+    def __init__(self, name, a: RobotPoint, b, zone=RESTRICTED, d_safe=0.0, eta_d=1.0):
+        super().__init__(name, zone, d_safe, eta_d)
+        self.a, self.b = a, b
+        self.robots = tuple(f.robot for f in (a, b) if isinstance(f, RobotPoint))
+
+    def evaluate(self, kins, W, w, dist):
+        xa, Ja = _point(kins, self.a)
+        if isinstance(self.b, RobotPoint):
+            xb, Jb = _point(kins, self.b)
+        else:
+            xb, Jb = self.b.position, None
+        D, g = geometry.point_point(xa, xb)
+        d = geometry.sqrt_safe(D)
+        dist[0] = d
+        row = W[0]
+        row[self.cols[self.a.robot]] += g @ Ja[:3]
+        zeta = 0.0
+        if Jb is not None:
+            row[self.cols[self.b.robot]] -= g @ Jb[:3]
+        else:
+            zeta = -float(g @ self.b.velocity)
+        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, 1e-4), W, w)
+
+
+class PointLine(Constraint):
+    """Point vs infinite line, squared distance. With ``line`` a robot shaft and ``point`` a
+    WorldPoint in the safe zone this is the entry sphere (the shaft stays within d_safe of the
+    entry point); with a robot point vs a world line it keeps a tool tip away from a line."""
+
+    kind = "point_line"
+
+    def __init__(self, name, point, line, zone=RESTRICTED, d_safe=0.0, eta_d=1.0):
+        super().__init__(name, zone, d_safe, eta_d)
+        self.point, self.line = point, line
+        self.robots = tuple(sorted({f.robot for f in (point, line) if isinstance(f, (RobotPoint, RobotShaft))}))
+
+    def evaluate(self, kins, W, w, dist):
+        if isinstance(self.point, RobotPoint):
+            x, Jx = _point(kins, self.point)
+            vx = None
+        else:
+            x, Jx, vx = self.point.position, None, self.point.velocity
+        if isinstance(self.line, RobotShaft):
+            k = kins[self.line.robot]
+            p, u, Jl = k.shaft_p, k.shaft_u, k.J6_shaft
+        else:
+            p, u, Jl = self.line.point, self.line.direction, None
+        D, g_x, g_u = geometry.point_line(x, p, u)
+        d = geometry.sqrt_safe(D)
+        dist[0] = d
+        row = W[0]
+        zeta = 0.0
+        if Jx is not None:
+            row[self.cols[self.point.robot]] += g_x @ Jx[:3]
+        else:
+            zeta += float(g_x @ vx)
+        if Jl is not None:
+            row[self.cols[self.line.robot]] += -g_x @ Jl[:3] + _cross(u, g_u) @ Jl[3:]
+        else:
+            zeta += float(-g_x @ self.line.velocity + g_u @ _cross(self.line.omega, u))
+        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, 1e-4), W, w)
+
+
+def entry_sphere(name: str, robot: int, center, radius: float, eta_d: float = 1.0) -> PointLine:
+    """The paper's entry sphere: the robot's shaft line stays within ``radius`` of ``center``."""
+    return PointLine(name, WorldPoint(center), RobotShaft(robot), zone=SAFE, d_safe=radius, eta_d=eta_d)
+
+
+class LineLine(Constraint):
+    """Shaft vs shaft (or vs a world line): segment-segment squared distance, restricted zone.
+
+    Continuous for parallel and nearly parallel shafts (see ``geometry``). With both lines on
+    robots, the row spans both robots' joints (the paper's shaft-shaft constraint).
+    """
+
+    kind = "line_line"
+
+    def __init__(self, name, a, b, zone=RESTRICTED, d_safe=0.0, eta_d=1.0):
+        super().__init__(name, zone, d_safe, eta_d)
+        self.a, self.b = a, b
+        self.robots = tuple(sorted({f.robot for f in (a, b) if isinstance(f, RobotShaft)}))
+
+    @staticmethod
+    def _line(kins, f):
+        if isinstance(f, RobotShaft):
+            k = kins[f.robot]
+            return k.shaft_p, k.shaft_u, -k.shaft_length, 0.0, k.J6_shaft
+        return f.point, f.direction, f.lo, f.hi, None
+
+    def evaluate(self, kins, W, w, dist):
+        p1, u1, lo1, hi1, J1 = self._line(kins, self.a)
+        p2, u2, lo2, hi2, J2 = self._line(kins, self.b)
+        D, g, s, t = geometry.segment_segment(p1, u1, lo1, hi1, p2, u2, lo2, hi2)
+        d = geometry.sqrt_safe(D)
+        dist[0] = d
+        row = W[0]
+        zeta = 0.0
+        if J1 is not None:
+            row[self.cols[self.a.robot]] += g @ J1[:3] + s * (_cross(u1, g) @ J1[3:])
+        else:
+            zeta += float(g @ self.a.velocity + s * (g @ _cross(self.a.omega, u1)))
+        if J2 is not None:
+            row[self.cols[self.b.robot]] -= g @ J2[:3] + t * (_cross(u2, g) @ J2[3:])
+        else:
+            zeta -= float(g @ self.b.velocity + t * (g @ _cross(self.b.omega, u2)))
+        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, 1e-4), W, w)
+
+
+def shaft_shaft(name: str, robot_a: int, robot_b: int, d_safe: float, eta_d: float = 1.0) -> LineLine:
+    return LineLine(name, RobotShaft(robot_a), RobotShaft(robot_b), zone=RESTRICTED, d_safe=d_safe, eta_d=eta_d)
+
+
+# --------------------------------------------------------------------------- joint limits
+class JointLimits:
+    """Joint position limits as VFI rows on each joint, q_min + m <= q <= q_max - m:
+
+    ``-qdot <= eta_d (q - q_min - m)`` and ``qdot <= eta_d (q_max - m - q)``. They are simple
+    bounds, so the QP applies them as OSQP variable bounds together with the velocity limits
+    (2 n rows of W, 0 extra rows in the solver).
+    """
+
+    kind = "joint_limits"
+
+    def __init__(self, name: str, robot: int, eta_d: float = 1.0, margin: float = 0.0):
+        self.name = name
+        self.robot = robot
+        self.eta_d = float(eta_d)
+        self.margin = float(margin)
+
+    def bounds(self, k) -> tuple[np.ndarray, np.ndarray]:
+        lo = self.eta_d * (k.q_min + self.margin - k.q)
+        hi = self.eta_d * (k.q_max - self.margin - k.q)
+        return lo, hi

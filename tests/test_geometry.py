@@ -1,0 +1,143 @@
+"""Distance functions and their gradients against central finite differences and brute force."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra.numpy import arrays
+
+from controllers import geometry as G
+
+vec = arrays(np.float64, 3, elements=st.floats(-0.2, 0.2))
+H = 1e-6
+
+
+def unit(v):
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-3 else np.array([0.0, 0.0, 1.0])
+
+
+def fd(f, x, h=H):
+    g = np.zeros(3)
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        g[i] = (f(x + e) - f(x - e)) / (2 * h)
+    return g
+
+
+def fd_dir(f, u, h=H):
+    """Directional derivatives of f along rotations of the unit vector u: returns g with
+    g . (w x u) = d/dt f(rot(w t) u) for w in the basis; compare with g_u projected."""
+    out = []
+    for i in range(3):
+        w = np.zeros(3)
+        w[i] = 1.0
+        def rot(a):
+            th = a
+            k = w
+            return u * np.cos(th) + np.cross(k, u) * np.sin(th) + k * (k @ u) * (1 - np.cos(th))
+        out.append((f(rot(h)) - f(rot(-h))) / (2 * h))
+    return np.array(out)
+
+
+@settings(max_examples=200, deadline=None)
+@given(vec, vec, vec)
+def test_point_line_gradients(x, p, u):
+    u = unit(u)
+    D, gx, gu = G.point_line(x, p, u)
+    assert np.allclose(fd(lambda y: G.point_line(y, p, u)[0], x), gx, atol=1e-7)
+    assert np.allclose(fd(lambda y: G.point_line(x, y, u)[0], p), -gx, atol=1e-7)
+    # rotating u about axis w changes u by w x u: dD = gu . (w x u) = (u x gu) . w
+    assert np.allclose(fd_dir(lambda v: G.point_line(x, p, v)[0], u), np.cross(u, gu), atol=1e-7)
+    v = x - p
+    assert np.isclose(D, np.linalg.norm(np.cross(v, u)) ** 2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(vec, vec)
+def test_point_point_gradient(a, b):
+    D, g = G.point_point(a, b)
+    assert np.isclose(D, np.sum((a - b) ** 2))
+    assert np.allclose(fd(lambda y: G.point_point(y, b)[0], a), g, atol=1e-7)
+
+
+def brute_segment(p1, u1, lo1, hi1, p2, u2, lo2, hi2, n=801):
+    s = np.linspace(lo1, hi1, n)
+    t = np.linspace(lo2, hi2, n)
+    c1 = p1[None, :] + s[:, None] * u1
+    c2 = p2[None, :] + t[:, None] * u2
+    d = np.linalg.norm(c1[:, None, :] - c2[None, :, :], axis=2)
+    return d.min()
+
+
+@settings(max_examples=60, deadline=None)
+@given(vec, vec, vec, vec)
+def test_segment_distance_matches_brute_force(p1, u1, p2, u2):
+    u1, u2 = unit(u1), unit(u2)
+    D, *_ = G.segment_segment(p1, u1, -0.3, 0.0, p2, u2, -0.3, 0.0)
+    ref = brute_segment(p1, u1, -0.3, 0.0, p2, u2, -0.3, 0.0)
+    assert np.sqrt(D) <= ref + 1e-12
+    assert np.sqrt(D) >= ref - 0.3 * 2 / 800  # grid resolution bound
+
+
+@settings(max_examples=200, deadline=None)
+@given(vec, vec, vec, vec)
+def test_segment_gradients_fd(p1, u1, p2, u2):
+    u1, u2 = unit(u1), unit(u2)
+    args = (-0.3, 0.0)
+    D, g, s, t = G.segment_segment(p1, u1, *args, p2, u2, *args)
+    if abs(abs(u1 @ u2) - 1.0) < 1e-6:
+        return  # exactly-parallel kinks are covered by the parallel tests below
+    f1 = lambda y: G.segment_segment(y, u1, *args, p2, u2, *args)[0]
+    f2 = lambda y: G.segment_segment(p1, u1, *args, y, u2, *args)[0]
+    fu1 = lambda v: G.segment_segment(p1, v, *args, p2, u2, *args)[0]
+    fu2 = lambda v: G.segment_segment(p1, u1, *args, p2, v, *args)[0]
+    assert np.allclose(fd(f1, p1), g, atol=2e-6)
+    assert np.allclose(fd(f2, p2), -g, atol=2e-6)
+    assert np.allclose(fd_dir(fu1, u1), np.cross(u1, s * g), atol=2e-6)
+    assert np.allclose(fd_dir(fu2, u2), np.cross(u2, -t * g), atol=2e-6)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-9, 1e-6, 1e-4, -1e-9, -1e-6])
+def test_parallel_and_nearly_parallel_shafts(angle):
+    """Two 300 mm shafts 10 mm apart, at a tiny angle: finite, correct distance, finite gradient,
+    matching finite differences where the distance is differentiable."""
+    p1 = np.array([0.0, 0.0, 0.0])
+    u1 = np.array([0.0, 0.0, 1.0])
+    p2 = np.array([0.01, 0.0, -0.05])  # ends offset: no corner-to-corner coincidence (a real kink)
+    u2 = np.array([np.sin(angle), 0.0, np.cos(angle)])
+    D, g, s, t = G.segment_segment(p1, u1, -0.3, 0.0, p2, u2, -0.3, 0.0)
+    ref = brute_segment(p1, u1, -0.3, 0.0, p2, u2, -0.3, 0.0, n=2001)
+    assert np.isfinite(D) and np.all(np.isfinite(g))
+    assert abs(np.sqrt(D) - ref) < 1e-6
+    # translation gradient is well defined even for parallel shafts: it pushes them apart along x
+    assert np.allclose(g / np.linalg.norm(g), [-1.0, 0.0, 0.0], atol=1e-3)
+    f1 = lambda y: G.segment_segment(y, u1, -0.3, 0.0, p2, u2, -0.3, 0.0)[0]
+    assert np.allclose(fd(f1, p1), g, atol=1e-7)
+
+
+def test_no_jump_through_parallel():
+    """Sweep the angle between two shafts through zero: the distance changes continuously
+    (Lipschitz in the angle), unlike infinite-line formulas that jump or return inf."""
+    p1, u1 = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    p2 = np.array([0.01, 0.002, 0.0])
+    angles = np.linspace(-1e-3, 1e-3, 2001)
+    d = []
+    for a in angles:
+        u2 = np.array([np.sin(a), 0.0, np.cos(a)])
+        d.append(np.sqrt(G.segment_segment(p1, u1, -0.3, 0.0, p2, u2, -0.3, 0.0)[0]))
+    d = np.array(d)
+    assert np.all(np.isfinite(d))
+    # |dd/dangle| <= segment length: the max step between samples is bounded accordingly
+    assert np.max(np.abs(np.diff(d))) <= 0.3 * (angles[1] - angles[0]) + 1e-12
+
+
+def test_parallel_overlap_picks_middle():
+    s, t = G.segment_params(np.zeros(3), np.array([0, 0, 1.0]), -0.3, 0.0,
+                            np.array([0.01, 0, -0.1]), np.array([0, 0, 1.0]), -0.3, 0.0)
+    # overlap on line 1 is s in [-0.3, -0.1]: middle -0.2; t is the matching point on line 2
+    assert np.isclose(s, -0.2) and np.isclose(t, -0.1)
+
+
+def test_point_plane():
+    n = np.array([0.0, 0.0, 1.0])
+    assert G.point_plane(np.array([0.1, 0.2, 0.05]), n, 0.02) == pytest.approx(0.03)

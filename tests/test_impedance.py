@@ -1,0 +1,155 @@
+"""MasterImpedance: sign and magnitude (hand-computed), saturation, rate limit, zeroing."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controllers.impedance import MasterImpedance
+from controllers.mapping import MotionMapping
+from controllers.quaternion import to_matrix, from_axis_angle
+
+DT = 1e-3
+Z = np.zeros(3)
+
+
+def _settled(imp: MasterImpedance, *args, n: int = 100) -> np.ndarray:
+    """Output once the rate limiter has caught up (each call sees the same input)."""
+    for _ in range(n):
+        f = imp.compute(*args)
+    return f
+
+
+def _wall_case(scale: float, R_reg: np.ndarray, push_master: np.ndarray):
+    """Slave stopped at a wall at its start position while the master moves by push_master."""
+    mp = MotionMapping(scale, R_reg)
+    p_m0, p_s0 = np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, -0.1])
+    mp.capture(p_m0, np.array([1.0, 0, 0, 0]), p_s0, np.array([1.0, 0, 0, 0]))
+    t_d, _ = mp.target(p_m0 + push_master, np.array([1.0, 0, 0, 0]))
+    t_err = p_s0 - t_d                          # t - t_d, slave stuck at p_s0
+    return t_err, mp.R_master_from_slave
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0 / 3.0])
+def test_wall_in_plus_x_resists_the_operator(scale):
+    # master pushed 10 mm in +x; the slave should have gone scale*10 mm but stays at the wall
+    t_err, R_ms = _wall_case(scale, np.eye(3), np.array([0.01, 0.0, 0.0]))
+    np.testing.assert_allclose(t_err, [-scale * 0.01, 0, 0], atol=1e-15)
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT)
+    f = _settled(imp, t_err, R_ms, scale, Z)
+    # hand-computed: 350 N/m * 10 mm of master displacement = 3.5 N, pointing back in -x
+    np.testing.assert_allclose(f, [-3.5, 0.0, 0.0], atol=1e-12)
+    assert f @ np.array([1.0, 0, 0]) < 0.0                     # opposes the push
+    # Eq. (7) read literally (-eta_f * t~^master with t~ = t - t_d) would point the other way
+    literal = -350.0 * (R_ms @ t_err) / scale
+    assert literal[0] > 0.0
+
+
+def test_registration_90_deg_about_z():
+    # master +x maps to slave +y; slave blocked in +y; master pushed 6 mm in +x, scale 1/3
+    R_reg = to_matrix(from_axis_angle([0, 0, 1], np.pi / 2))
+    t_err, R_ms = _wall_case(1.0 / 3.0, R_reg, np.array([0.006, 0.0, 0.0]))
+    np.testing.assert_allclose(t_err, [0.0, -0.002, 0.0], atol=1e-15)   # error in the slave frame is along -y
+    imp = MasterImpedance(eta_f=100.0, eta_v=10.0, dt=DT)
+    f = _settled(imp, t_err, R_ms, 1.0 / 3.0, Z)
+    np.testing.assert_allclose(f, [-0.6, 0.0, 0.0], atol=1e-12)        # 100 N/m * 6 mm, back along -x
+
+
+def test_damping_opposes_master_velocity():
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT)
+    f = _settled(imp, Z, np.eye(3), 0.5, np.array([0.0, 0.2, -0.1]))
+    np.testing.assert_allclose(f, [0.0, -2.0, 1.0], atol=1e-12)
+    # stiffness and damping add: error 1 mm (slave frame) at scale 1/2 -> 2 mm master -> 0.7 N
+    f = _settled(imp, np.array([0.0, 0.0, 0.001]), np.eye(3), 0.5, np.array([0.01, 0.0, 0.0]))
+    np.testing.assert_allclose(f, [-0.1, 0.0, 0.7], atol=1e-12)
+
+
+def test_saturation_keeps_direction():
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT, force_max=10.0)
+    e = np.array([0.03, -0.04, 0.0])                   # 50 mm, scale 1 -> 17.5 N unsaturated
+    f = _settled(imp, e, np.eye(3), 1.0, Z, n=200)
+    assert imp.saturated
+    np.testing.assert_allclose(np.linalg.norm(f), 10.0, rtol=1e-12)
+    np.testing.assert_allclose(f / np.linalg.norm(f), e / np.linalg.norm(e), atol=1e-12)
+
+
+def test_rate_limit_bounds_per_cycle_change():
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT, rate_max=500.0)
+    e = np.array([0.0, 0.0, 0.02])                      # 7 N target at scale 1
+    fs = [imp.compute(e, np.eye(3), 1.0, Z).copy() for _ in range(20)]
+    np.testing.assert_allclose(fs[0], [0, 0, 0.5], atol=1e-12)          # 500 N/s * 1 ms
+    np.testing.assert_allclose(fs[9], [0, 0, 5.0], atol=1e-12)
+    np.testing.assert_allclose(fs[13], [0, 0, 7.0], atol=1e-12)         # reached after 14 cycles
+    assert imp.rate_limited is False
+    np.testing.assert_allclose(imp.force, fs[-1])
+
+
+vec3 = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(vec3, vec3), min_size=2, max_size=40))
+def test_rate_and_saturation_hold_for_any_input(seq):
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT)
+    prev = np.zeros(3)
+    for e, v in seq:
+        f = imp.compute(0.1 * e, np.eye(3), 0.5, v)
+        assert np.linalg.norm(f - prev) <= 500.0 * DT + 1e-12
+        assert np.linalg.norm(f) <= 10.0 + 1e-12
+        prev = f
+
+
+def test_zero_is_immediate_and_restarts_the_ramp():
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT)
+    e = np.array([0.02, 0.0, 0.0])
+    _settled(imp, e, np.eye(3), 1.0, Z)
+    np.testing.assert_allclose(imp.force, [7.0, 0, 0])
+    imp.zero()
+    np.testing.assert_array_equal(imp.force, 0.0)                       # exactly zero, not ramped
+    f = imp.compute(e, np.eye(3), 1.0, Z)
+    np.testing.assert_allclose(f, [0.5, 0, 0], atol=1e-12)              # ramps up again from zero
+
+
+@pytest.mark.parametrize("where", ["t_err", "R", "scale", "velocity", "scale<=0"])
+def test_non_finite_input_gives_zero_at_once(where):
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT)
+    e, R, s, v = np.array([0.02, 0.0, 0.0]), np.eye(3), 1.0, np.zeros(3)
+    _settled(imp, e, R, s, v)
+    assert imp.last_valid and np.linalg.norm(imp.force) > 6.9
+    if where == "t_err":
+        e = np.array([np.nan, 0.0, 0.0])
+    elif where == "R":
+        R = R.copy()
+        R[1, 2] = np.inf
+    elif where == "scale":
+        s = np.nan
+    elif where == "velocity":
+        v = np.array([0.0, -np.inf, 0.0])
+    else:
+        s = 0.0
+    f = imp.compute(e, R, s, v)
+    np.testing.assert_array_equal(f, 0.0)
+    np.testing.assert_array_equal(imp.force, 0.0)
+    assert not imp.last_valid
+    f = imp.compute(np.array([0.02, 0.0, 0.0]), np.eye(3), 1.0, np.zeros(3))
+    assert imp.last_valid
+    np.testing.assert_allclose(f, [0.5, 0, 0], atol=1e-12)              # restarts from zero
+
+
+def test_rejects_bad_parameters():
+    for kw in ({"eta_f": -1.0}, {"dt": 0.0}, {"force_max": np.nan}, {"rate_max": 0.0}):
+        args = {"eta_f": 350.0, "eta_v": 10.0, "dt": DT, **kw}
+        with pytest.raises(ValueError):
+            MasterImpedance(**args)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 14), st.sampled_from([np.nan, np.inf, -np.inf]), st.sampled_from([0.0, 10.0]))
+def test_any_non_finite_entry_gives_zero(index, bad, eta):
+    """One bad entry anywhere in t_err (0-2), R (3-11) or velocity (12-14), for zero gains too."""
+    imp = MasterImpedance(eta_f=eta, eta_v=eta, dt=DT)
+    flat = np.concatenate([[0.01, 0.0, -0.02], np.eye(3).ravel(), [0.0, 0.1, 0.0]])
+    _settled(imp, flat[:3], flat[3:12].reshape(3, 3), 0.5, flat[12:])
+    flat[index] = bad
+    f = imp.compute(flat[:3], flat[3:12].reshape(3, 3), 0.5, flat[12:])
+    np.testing.assert_array_equal(f, 0.0)
+    assert not imp.last_valid
