@@ -20,6 +20,7 @@ small temporaries.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import math
 from typing import Sequence
 
 import numpy as np
@@ -162,24 +163,45 @@ class PointPlane(Constraint):
         self.rows = len(self.N)
         self.point = point
         self.robots = (point.robot,)
+        self._N = np.ascontiguousarray(self.N)
+        self._negN = -self._N
         self.plane_velocity = np.zeros((self.rows, 3))
         if plane_names is None:
             plane_names = [f"{i}" for i in range(self.rows)]
         self.names = [f"{name}/{p}" for p in plane_names]
 
+    @property
+    def plane_velocity(self) -> np.ndarray:
+        """(k, 3) m/s: translation velocity of each plane (moving on its own)."""
+        return self._plane_velocity
+
+    @plane_velocity.setter
+    def plane_velocity(self, v) -> None:
+        self._plane_velocity = np.broadcast_to(np.asarray(v, dtype=float), (self.rows, 3)).copy()
+        self._plane_velocity.flags.writeable = False  # assign a new array: zeta is cached here
+        self._zeta = -np.einsum("ij,ij->i", self.N, self._plane_velocity)
+        self._moving = bool(self._zeta.any())
+
     def evaluate(self, kins, W, w, dist):
         x, J6 = _point(kins, self.point)
-        d = self.N @ x - self.c
+        d = self._N @ x
+        d -= self.c
         dist[:] = d
-        zeta = -np.einsum("ij,ij->i", self.N, self.plane_velocity) if self.plane_velocity.any() else 0.0
-        Jd = self.N @ J6[:3]
         cols = self.cols[self.point.robot]
+        d -= self.d_safe
+        d *= self.eta_d
         if self.zone == RESTRICTED:
-            W[:, cols] = -Jd
-            w[:] = self.eta_d * (d - self.d_safe) + zeta - self.d_safe_rate
+            W[:, cols] = self._negN @ J6[:3]
+            w[:] = d
+            if self._moving:
+                w += self._zeta
         else:
-            W[:, cols] = Jd
-            w[:] = self.eta_d * (self.d_safe - d) - (zeta - self.d_safe_rate)
+            W[:, cols] = self._N @ J6[:3]
+            np.negative(d, out=w)
+            if self._moving:
+                w -= self._zeta
+        if self.d_safe_rate:
+            w += self.d_safe_rate if self.zone == RESTRICTED else -self.d_safe_rate
 
 
 # --------------------------------------------------------------------------- squared distances
@@ -223,8 +245,49 @@ class PointLine(Constraint):
         super().__init__(name, zone, d_safe, eta_d)
         self.point, self.line = point, line
         self.robots = tuple(sorted({f.robot for f in (point, line) if isinstance(f, (RobotPoint, RobotShaft))}))
+        self._entry_sphere = isinstance(point, WorldPoint) and isinstance(line, RobotShaft)
+        self._g6 = np.zeros(6)
+
+    def _evaluate_entry(self, kins, W, w, dist):
+        """World point vs robot shaft (the entry sphere) in plain floats: one Jacobian product."""
+        k = kins[self.line.robot]
+        x0, x1, x2 = self.point.position.tolist()
+        p0, p1, p2 = k.shaft_p.tolist()
+        u0, u1, u2 = k.shaft_u.tolist()
+        v0, v1, v2 = x0 - p0, x1 - p1, x2 - p2
+        vu = v0 * u0 + v1 * u1 + v2 * u2
+        w0, w1, w2 = v0 - vu * u0, v1 - vu * u1, v2 - vu * u2
+        D = w0 * w0 + w1 * w1 + w2 * w2
+        d = math.sqrt(D)
+        dist[0] = d
+        # dD/dp = -2w, dD/du = -2 vu w -> angular part u x dD/du = -2 vu (u x w)
+        c = -2.0 * vu
+        g6 = self._g6
+        g6[0], g6[1], g6[2] = -2.0 * w0, -2.0 * w1, -2.0 * w2
+        g6[3] = c * (u1 * w2 - u2 * w1)
+        g6[4] = c * (u2 * w0 - u0 * w2)
+        g6[5] = c * (u0 * w1 - u1 * w0)
+        vx = self.point.velocity
+        zeta = 2.0 * float(w0 * vx[0] + w1 * vx[1] + w2 * vx[2]) if self._point_moving else 0.0
+        ds = self.d_safe
+        scale = 2.0 * max(d, ds, 1e-4)
+        sign = -1.0 / scale if self.zone == RESTRICTED else 1.0 / scale
+        g6 *= sign
+        W[0, self.cols[self.line.robot]] = g6 @ k.J6_shaft
+        h_safe = ds * ds
+        zeta_safe = zeta - self.d_safe_rate_h(h_safe)
+        if self.zone == RESTRICTED:
+            w[0] = (self.eta_d * (D - h_safe) + zeta_safe) / scale
+        else:
+            w[0] = (self.eta_d * (h_safe - D) - zeta_safe) / scale
+
+    @property
+    def _point_moving(self) -> bool:
+        return bool(self.point.velocity.any())
 
     def evaluate(self, kins, W, w, dist):
+        if self._entry_sphere:
+            return self._evaluate_entry(kins, W, w, dist)
         if isinstance(self.point, RobotPoint):
             x, Jx = _point(kins, self.point)
             vx = None
@@ -318,6 +381,7 @@ class JointLimits:
         self.margin = float(margin)
 
     def bounds(self, k) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) joint velocity bounds from the VFI rows at the robot's current q."""
         lo = self.eta_d * (k.q_min + self.margin - k.q)
         hi = self.eta_d * (k.q_max - self.margin - k.q)
         return lo, hi

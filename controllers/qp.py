@@ -16,6 +16,8 @@ numeric arrays are written in place and passed to ``OSQP.update`` in pattern ord
 Hard constraints: OSQP meets constraints only to its tolerance, so the solver sees w tightened by
 ``margin`` and the returned solution is then certified: if any row still exceeds w by more than
 ``tolerance`` the solution is scaled back towards zero (feasible when w >= 0) until it holds.
+ADMM can stall on degenerate active sets; when OSQP returns no acceptable solution the same
+tightened problem is solved by DAQP (a dense dual active-set method) and certified the same way.
 Every failure (infeasible, time limit, iteration limit, non-finite data) gives ``ok=False``,
 an explicit ``status`` and qdot = 0 (hold), never an exception.
 """
@@ -26,6 +28,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -34,6 +37,31 @@ from . import quaternion as Q
 from .constraints import Constraint, JointLimits
 
 _S = osqp.SolverStatus
+OSQP_INFTY = 1e30
+_STATUS_NAMES = {_S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
+                 _S.OSQP_DUAL_INFEASIBLE: "unbounded", _S.OSQP_DUAL_INFEASIBLE_INACCURATE: "unbounded",
+                 _S.OSQP_MAX_ITER_REACHED: "max_iterations", _S.OSQP_TIME_LIMIT_REACHED: "time_limit",
+                 }
+
+
+def rotation_term(r: np.ndarray, r_d: np.ndarray) -> tuple[float, list[float], float]:
+    """Switching sign sigma, g with J_r~^T r~ = J_w^T g, and the rotation error angle (rad).
+
+    With r~ = r* r_d + sigma (sigma = -1 when r and r_d are on the same hemisphere), and
+    haminus4(b)^T a = a b* for unit b, J_r~^T r~ = J_w^T (0.5 sigma vec3(r_d r*)).
+    Plain floats: a few dozen flops are cheaper than numpy calls on 4-vectors.
+    """
+    a0, a1, a2, a3 = r_d.tolist()
+    b0, b1, b2, b3 = r.tolist()
+    dot = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+    sigma = -1.0 if dot >= 0.0 else 1.0
+    # vec3(r_d * conj(r)) = -a0 b_v + b0 a_v - a_v x b_v
+    x = -a0 * b1 + b0 * a1 - (a2 * b3 - a3 * b2)
+    y = -a0 * b2 + b0 * a2 - (a3 * b1 - a1 * b3)
+    z = -a0 * b3 + b0 * a3 - (a1 * b2 - a2 * b1)
+    h = 0.5 * sigma
+    angle = 2.0 * math.acos(min(1.0, abs(dot)))
+    return sigma, [h * x, h * y, h * z], angle
 
 
 @dataclass
@@ -47,11 +75,14 @@ class QPConfig:
     lambdas: Sequence[Sequence[float]] | None = None  # Lambda diagonal per robot
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
-    max_iter: int = 4000
+    max_iter: int = 150                     # then the DAQP fallback (bounded step time)
     time_limit_s: float = 0.0               # 0 = no limit
-    margin: float = 2e-5                    # tightening of w (distance-rate units, m/s or rad/s)
+    # Tightening of w (distance-rate units, m/s or rad/s) so ADMM's tolerance cannot cross a hard
+    # constraint; it moves a VFI's resting boundary inwards by margin/eta_d (20 um at eta_d = 1/s).
+    margin: float = 2e-5
     tolerance: float = 1e-6                 # certified max violation of W qdot <= w
     failures_to_fault: int = 5              # used by the bridge
+    fallback: bool = True                   # DAQP on the same problem when OSQP does not converge
 
     def validate(self, n_robots: int) -> None:
         if not 0.0 <= self.alpha <= 1.0:
@@ -75,7 +106,12 @@ class QPConfig:
 
 @dataclass
 class QPResult:
-    """What one control step produced, with diagnostics."""
+    """What one control step produced, with diagnostics.
+
+    ``status``: solved | solved_inaccurate (certified feasible) | infeasible | unbounded |
+    max_iterations | time_limit | non_finite_input | non_finite_data | non_finite_output |
+    violation | solver_error. ``ok`` False always comes with qdot = 0.
+    """
 
     ok: bool
     status: str
@@ -87,6 +123,7 @@ class QPResult:
     scaled: float = 1.0                     # 1 unless the certification step scaled qdot back
     translation_error: np.ndarray = field(default_factory=lambda: np.zeros(0))  # m, per robot
     rotation_error: np.ndarray = field(default_factory=lambda: np.zeros(0))     # rad, per robot
+    solver: str = "osqp"                    # "daqp" when the fallback produced the solution
 
 
 class TeleopQP:
@@ -111,7 +148,9 @@ class TeleopQP:
             raise ValueError("lambdas must give one value per joint of each robot")
         self.lam2 = [np.asarray(l, dtype=float) ** 2 for l in lam]
         a = config.alpha
-        self.row_w = np.array([a, a, a] + [(1.0 - a) / 4.0] * 3)  # J6 rows: [J_t; J_w] weights
+        # J6 rows [J_t; J_w] weights: alpha J_t^T J_t + (1 - alpha) J_r~^T J_r~ = J6^T diag(row_w) J6
+        self._row_w_col = np.array([a, a, a] + [(1.0 - a) / 4.0] * 3)[:, None]
+        self._wlam2 = [w * l2 for w, l2 in zip(self.weights, self.lam2)]
 
         # Constraint row layout.
         self.m = sum(c.rows for c in self.constraints)
@@ -127,6 +166,16 @@ class TeleopQP:
         self.lb = np.zeros(self.n)
         self.ub = np.zeros(self.n)
         self.v_max = np.concatenate([k.v_max for k in self.kins])
+        # Joint limits as bound vectors over all joints (no limits: the velocity bound alone).
+        self._qall = np.zeros(self.n)
+        self._jl_min = np.full(self.n, -1e9)
+        self._jl_max = np.full(self.n, 1e9)
+        self._jl_eta = np.ones(self.n)
+        for jl in self.joint_limits:
+            k, s = self.kins[jl.robot], self.cols[jl.robot]
+            self._jl_min[s] = k.q_min + jl.margin
+            self._jl_max[s] = k.q_max - jl.margin
+            self._jl_eta[s] = jl.eta_d
 
         # Fixed sparsity patterns.
         Pmask = np.zeros((self.n, self.n), dtype=bool)
@@ -138,19 +187,37 @@ class TeleopQP:
             for r in c.robots:
                 Amask[self.row0[i]:self.row0[i + 1], self.cols[r]] = True
         Amask[self.m:, :] = np.eye(self.n, dtype=bool)
-        self.P = np.zeros((self.n, self.n))
-        self.A = np.zeros((self.m + self.n, self.n))
-        self.A[self.m:, :] = np.eye(self.n)
-        self._pidx, Pcsc = self._pattern(Pmask)
-        self._aidx, Acsc = self._pattern(Amask)
-        self.l = np.full(self.m + self.n, -np.inf)
-        self.u = np.full(self.m + self.n, np.inf)
+        Pcsc, Acsc = self._csc(Pmask), self._csc(Amask)
+        # P data in CSC order is block after block (columns ascending); within a block, the upper
+        # triangle of that block column by column: index into each block's own ravel().
+        self._pidx_block, self._pslices, self._pdiag, off = [], [], [], 0
+        for s in self.cols:
+            nb = s.stop - s.start
+            cj, ri = np.nonzero(np.triu(np.ones((nb, nb), dtype=bool)).T)
+            self._pidx_block.append(ri * nb + cj)
+            self._pslices.append(slice(off, off + len(ri)))
+            self._pdiag.append(np.nonzero(ri == cj)[0])
+            off += len(ri)
+        self._Px = np.zeros(off)
+        # A data in CSC order; the identity rows are constant, the W rows are read from W.
+        cols_a, rows_a = np.nonzero(Amask.T)
+        self._Ax = np.where(rows_a >= self.m, 1.0, 0.0)
+        self._ax_w = np.nonzero(rows_a < self.m)[0]
+        self._aidx_w = rows_a[self._ax_w] * self.n + cols_a[self._ax_w]
+        self.l = np.full(self.m + self.n, -OSQP_INFTY)
+        self.u = np.full(self.m + self.n, OSQP_INFTY)
         self.f = np.zeros(self.n)
+        self._v6 = np.zeros(6)
         self.solver = osqp.OSQP()
-        self.solver.setup(Pcsc, self.f, Acsc, self.l, self.u, verbose=False, polish=False,
+        self.solver.setup(Pcsc, self.f, Acsc, self.l, self.u, verbose=False, polishing=False,
                           eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
-                          time_limit=config.time_limit_s, warm_starting=True,
+                          time_limit=config.time_limit_s if config.time_limit_s > 0 else 1e10,
+                          warm_starting=True,
                           adaptive_rho_interval=25, check_termination=10)
+        # The extension object behind the wrapper: its update/solve skip the wrapper's per-call
+        # copies and warnings (about 3x cheaper). Fall back to the public API if it changes.
+        ext = getattr(self.solver, "_solver", None)
+        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info")) else None
         self.zero = np.zeros(self.n)
         self.last_x = np.zeros(self.n)
 
@@ -159,11 +226,12 @@ class TeleopQP:
         """Inequality rows of W qdot <= w, counting each joint limit as two rows."""
         return self.m + 2 * sum(self.kins[j.robot].n for j in self.joint_limits)
 
-    def _pattern(self, mask: np.ndarray):
+    @staticmethod
+    def _csc(mask: np.ndarray) -> sp.csc_matrix:
         cols, rows = np.nonzero(mask.T)  # column-major order = CSC data order
         csc = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=mask.shape)
         csc.sort_indices()
-        return rows * mask.shape[1] + cols, csc
+        return csc
 
     # ------------------------------------------------------------------ per cycle
     def _fail(self, status: str, t0: float, te=None, re=None) -> QPResult:
@@ -175,90 +243,131 @@ class TeleopQP:
         """One control step at joint positions ``qs`` towards tip targets (t_d, r_d) per robot."""
         t0 = time.perf_counter()
         cfg = self.config
-        for i in range(self.N):
-            if not (np.isfinite(qs[i]).all() and np.isfinite(t_d[i]).all() and np.isfinite(r_d[i]).all()):
-                return self._fail("non_finite_input", t0)
         te = np.empty(self.N)
         re = np.empty(self.N)
-        P, f = self.P, self.f
+        f, v6, Px = self.f, self._v6, self._Px
+        c_t = cfg.alpha * cfg.eta
+        c_r = (1.0 - cfg.alpha) * cfg.eta
         for i, k in enumerate(self.kins):
             k.update(qs[i])
-            s = self.cols[i]
             wi = self.weights[i]
             e_t = k.t - t_d[i]
-            rd = r_d[i]
-            r_err, _ = Q.switching_error(k.r, rd)
-            # J_r~^T r~ = J_w^T g with g = 0.5 haminus4(r)[:,1:]^T C4 haminus4(r_d)^T r~
-            g = 0.5 * (Q.haminus4(k.r)[:, 1:].T @ (Q.C4 @ (Q.haminus4(rd).T @ r_err)))
+            sigma, g, angle = rotation_term(k.r, r_d[i])
             J6 = k.J6
-            Jw = J6 * self.row_w[:, None]
-            Pi = J6.T @ Jw
-            Pi.flat[:: k.n + 1] += self.lam2[i]
-            P[s, s] = wi * Pi
-            f[s] = (wi * cfg.eta) * (J6.T @ np.concatenate((cfg.alpha * e_t, (1.0 - cfg.alpha) * g)))
+            # P_i = w_i (J6^T diag(row_w) J6 + Lambda^2), written straight into OSQP's data order
+            Pi = J6.T @ (J6 * self._row_w_col)
+            Pv = Px[self._pslices[i]]
+            np.multiply(Pi.ravel()[self._pidx_block[i]], wi, out=Pv)
+            Pv[self._pdiag[i]] += self._wlam2[i]
+            # f_i = w_i eta J6^T [alpha e_t; (1 - alpha) g]
+            np.multiply(e_t, wi * c_t, out=v6[:3])
+            h = wi * c_r
+            v6[3], v6[4], v6[5] = h * g[0], h * g[1], h * g[2]
+            np.dot(v6, J6, out=f[self.cols[i]])
             te[i] = math.sqrt(float(e_t @ e_t))
-            re[i] = 2.0 * math.acos(min(1.0, abs(float(Q.mul(Q.conj(k.r), rd)[0]))))
+            re[i] = angle
         W, w = self.W, self.w
         W.fill(0.0)
         for c, Wc, wc, dc in self._Wviews:
             c.evaluate(self.kins, Wc, wc, dc)
-        np.negative(self.v_max, out=self.lb)
-        np.copyto(self.ub, self.v_max)
-        for jl in self.joint_limits:
-            lo, hi = jl.bounds(self.kins[jl.robot])
-            s = self.cols[jl.robot]
-            np.maximum(self.lb[s], lo, out=self.lb[s])
-            np.minimum(self.ub[s], hi, out=self.ub[s])
-        # A joint already beyond a limit must move back, but never faster than its velocity limit.
-        np.minimum(self.lb, self.v_max, out=self.lb)
-        np.maximum(self.ub, -self.v_max, out=self.ub)
-        if not (np.isfinite(W).all() and np.isfinite(w).all() and np.isfinite(P).all() and np.isfinite(f).all()):
-            return self._fail("non_finite_data", t0, te, re)
+        # Joint-limit VFI rows and velocity limits, all robots at once:
+        # max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), and a joint
+        # already beyond a limit moves back no faster than its velocity limit.
+        lb, ub, qall = self.lb, self.ub, self._qall
+        for i, k in enumerate(self.kins):
+            qall[self.cols[i]] = k.q
+        np.subtract(self._jl_min, qall, out=lb)
+        lb *= self._jl_eta
+        np.clip(lb, -self.v_max, self.v_max, out=lb)
+        np.subtract(self._jl_max, qall, out=ub)
+        ub *= self._jl_eta
+        np.clip(ub, -self.v_max, self.v_max, out=ub)
         m = self.m
-        self.A[:m] = W
+        Ax = W.ravel()[self._aidx_w]
+        self._Ax[self._ax_w] = Ax
         u, l = self.u, self.l
         np.subtract(w, cfg.margin, out=u[:m])
         # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
-        mid = 0.5 * (self.lb + self.ub)
-        np.maximum(self.ub - cfg.margin, mid, out=u[m:])
-        np.minimum(self.lb + cfg.margin, mid, out=l[m:])
-        self.solver.update(Px=P.ravel()[self._pidx], Ax=self.A.ravel()[self._aidx], q=f, l=l, u=u)
-        res = self.solver.solve()
-        info = res.info
-        status = info.status_val
-        solve_us = info.solve_time * 1e6
-        x = res.x
-        if status != _S.OSQP_SOLVED or x is None or not np.isfinite(x).all():
-            name = {_S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
-                    _S.OSQP_DUAL_INFEASIBLE: "unbounded", _S.OSQP_DUAL_INFEASIBLE_INACCURATE: "unbounded",
-                    _S.OSQP_MAX_ITER_REACHED: "max_iterations", _S.OSQP_TIME_LIMIT_REACHED: "time_limit",
-                    _S.OSQP_SOLVED_INACCURATE: "inaccurate"}.get(status, "solver_error")
-            if status == _S.OSQP_SOLVED and (x is None or not np.isfinite(x).all()):
+        mid = 0.5 * (lb + ub)
+        np.maximum(ub - cfg.margin, mid, out=u[m:])
+        np.minimum(lb + cfg.margin, mid, out=l[m:])
+        # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
+        # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
+        if not math.isfinite(float(f.sum() + Ax.sum() + u.sum())):
+            bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
+            return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
+        x, status, iters, solve_us = self._solve()
+        accepted = status == _S.OSQP_SOLVED
+        solver = "osqp"
+        if not accepted and cfg.fallback and status not in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE):
+            # ADMM can stall on degenerate active sets (many walls binding with tiny multipliers).
+            # Solve the same tightened problem with an exact dual active-set method instead.
+            xf, ok_f, us_f = self._solve_daqp()
+            solve_us += us_f
+            if ok_f:
+                x, accepted, solver, status = xf, True, "daqp", _S.OSQP_SOLVED
+            # OSQP's own iterates stay as they are: close to the solution, they warm start the
+            # next cycle better than anything reset (zeroed duals make the next solve cold).
+        if status == _S.OSQP_SOLVED_INACCURATE:
+            accepted = True  # used only if certified feasible below, and labelled as such
+        if not accepted or not math.isfinite(float(x.sum())):
+            name = _STATUS_NAMES.get(status, "solver_error")
+            if accepted:
                 name = "non_finite_output"
             r = self._fail(name, t0, te, re)
-            r.iterations, r.solve_time_us = int(info.iter), solve_us
-            # A failed solve leaves the ADMM iterates wherever they stopped: start clean next time.
-            self.solver.warm_start(x=self.zero, y=np.zeros(m + self.n))
+            r.iterations, r.solve_time_us = iters, solve_us
+            if status in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE, _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+                          _S.OSQP_DUAL_INFEASIBLE_INACCURATE) or not math.isfinite(float(x.sum())):
+                # after an infeasibility certificate the iterates diverge: start clean next time
+                self.solver.warm_start(x=self.zero, y=np.zeros(m + self.n))
             return r
-        x = np.array(x)
         scaled = 1.0
         viol = self._violation(x)
         if viol > cfg.tolerance:
             scaled = self._certify(x)
-            x *= scaled
+            x = x * scaled
             viol = self._violation(x)
+        # An inaccurate solution is used only once certified feasible (it is then safe, just not
+        # quite optimal); anything still violating a hard constraint is refused.
+        ok = viol <= cfg.tolerance
+        label = ("solved" if status == _S.OSQP_SOLVED else "solved_inaccurate") if ok else "violation"
         self.last_x = x
-        result = QPResult(viol <= cfg.tolerance, "solved" if viol <= cfg.tolerance else "violation",
-                          x if viol <= cfg.tolerance else self.zero.copy(), int(info.iter), solve_us,
-                          (time.perf_counter() - t0) * 1e6, viol, scaled, te, re)
-        return result
+        return QPResult(ok, label, x if ok else self.zero.copy(), iters, solve_us,
+                        (time.perf_counter() - t0) * 1e6, viol, scaled, te, re, solver)
+
+    def _solve_daqp(self) -> tuple[np.ndarray, bool, float]:
+        """The current (tightened) problem, dense, on DAQP: (x, ok, solve time in us)."""
+        P, f, W, _, _, _ = self.dense_problem()
+        m = self.m
+        bu = np.concatenate([self.u[m:], self.u[:m]])
+        bl = np.concatenate([self.l[m:], np.full(m, -1e30)])
+        t = time.perf_counter()
+        try:
+            x, _, exitflag, _ = daqp.solve(P, f.copy(), np.ascontiguousarray(W), bu, bl)
+        except Exception:  # a solver error is a failed step, never an exception in the loop
+            return self.zero.copy(), False, (time.perf_counter() - t) * 1e6
+        us = (time.perf_counter() - t) * 1e6
+        x = np.asarray(x, dtype=float)
+        return x, bool(exitflag == 1 and np.isfinite(x).all()), us
+
+    def _solve(self):
+        """Update the numeric data in place and solve; returns (x copy, status, iterations, us)."""
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(q=self.f, l=self.l, u=self.u)
+            ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
+            ext.solve()
+            info = ext.info
+            return np.array(ext.solution.x), info.status_val, int(info.iter), info.solve_time * 1e6
+        self.solver.update(Px=self._Px, Ax=self._Ax, q=self.f, l=self.l, u=self.u)
+        res = self.solver.solve(raise_error=False)
+        return np.array(res.x), res.info.status_val, int(res.info.iter), res.info.solve_time * 1e6
 
     def _violation(self, x: np.ndarray) -> float:
-        v = 0.0
-        if self.m:
-            v = float(np.max(self.W @ x - self.w))
-        v = max(v, float(np.max(x - self.ub)), float(np.max(self.lb - x)))
-        return max(v, 0.0)
+        """Worst violation of W x <= w and lb <= x <= ub (0 if none)."""
+        v = (self.W @ x - self.w).max() if self.m else 0.0
+        b = np.maximum(x - self.ub, self.lb - x).max()
+        return max(float(v), float(b), 0.0)
 
     def _certify(self, x: np.ndarray) -> float:
         """Largest s in [0, 1] with s*x feasible, where rows allow it (w >= 0 there)."""
@@ -294,4 +403,11 @@ class TeleopQP:
 
     def dense_problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P, f, W, w, lb, ub) of the last step in dense form, for independent solvers in tests."""
-        return self.P.copy(), self.f.copy(), self.W.copy(), self.w.copy(), self.lb.copy(), self.ub.copy()
+        P = np.zeros((self.n, self.n))
+        for i, s in enumerate(self.cols):
+            nb = s.stop - s.start
+            blk = np.zeros(nb * nb)
+            blk[self._pidx_block[i]] = self._Px[self._pslices[i]]
+            blk = blk.reshape(nb, nb)
+            P[s, s] = blk + np.triu(blk, 1).T
+        return P, self.f.copy(), self.W.copy(), self.w.copy(), self.lb.copy(), self.ub.copy()

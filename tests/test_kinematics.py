@@ -97,7 +97,7 @@ def _constraints():
     moving_line = C.WorldLine([0.0, 0.05, 0.2], [0.3, 0.2, 1.0], lo=-0.2, hi=0.2,
                               velocity=[0.0, 0.01, 0.0], omega=[0.1, -0.2, 0.05])
     plane = C.PointPlane("plane", C.RobotPoint(0), [[0.0, 0.2, 1.0], [1.0, 0.0, 0.0]], [0.05, -0.1])
-    plane.plane_velocity[:] = [[0.0, 0.0, 0.01], [0.02, 0.0, 0.0]]
+    plane.plane_velocity = [[0.0, 0.0, 0.01], [0.02, 0.0, 0.0]]
     return [
         plane,
         C.PointPlane("plane_safe", C.RobotPoint(1, "shaft"), [[0.0, 0.0, 1.0]], [0.5], zone=C.SAFE, d_safe=0.1),
