@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+from controllers.quaternion import to_matrix
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
 from drivers.base import register
@@ -223,11 +224,12 @@ class ScriptedOperator:
 class SimMaster(EmulatedMaster):
     """Master handle held by a ``ScriptedOperator``'s hand through a spring (``hand_stiffness`` N/m).
 
-    Reported position = hand(t) + F / k, F (N) the force the master applies now (the last accepted
-    command while ENABLED, see ``EmulatedMaster``): when the bridge pushes back, the handle gives way
-    and the force grows while the hand keeps going. F is taken in the master base frame (the contract
-    says body frame; the simulated handle has no rotational compliance, so orientation is the hand's
-    and torque is ignored). Buttons come from the operator's events.
+    Reported position = hand(t) + R F / k, F (N) the force the master applies now (the last accepted
+    command while ENABLED, see ``EmulatedMaster``), given in the body frame as the contract says and
+    rotated into the base frame by the handle's orientation R: when the bridge pushes back, the
+    handle gives way and the force grows while the hand keeps going. The simulated handle has no
+    rotational compliance, so orientation is the hand's and torque is ignored. Buttons come from the
+    operator's events.
     """
 
     def __init__(self, name: str, operator: ScriptedOperator, hand_stiffness: float = 300.0,
@@ -240,7 +242,8 @@ class SimMaster(EmulatedMaster):
 
     def _pose(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         p, q = self.operator.hand(now)
-        return p + self.applied_force / self.hand_stiffness, q
+        # The command is a body-frame wrench (CRTK body/servo_cf): rotate it into the base frame.
+        return p + to_matrix(q) @ self.applied_force / self.hand_stiffness, q
 
     def _buttons(self, now: float) -> ButtonState:
         return self.operator.buttons(now)

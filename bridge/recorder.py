@@ -1,0 +1,132 @@
+"""Per-cycle recording into preallocated arrays (the publish phase), and metrics computed after
+the run from the recorded encoder readings (off the critical path).
+
+Every reported distance and violation is computed from the *measured* joint positions, as the
+paper computed them from the robots' encoders; the controller's own view (at the setpoints) is
+kept too.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controllers.constraints import RESTRICTED
+
+STATE_NAMES = ["DISABLED", "ENABLING", "ALIGNING", "FOLLOWING", "CLUTCHED", "FAULT"]
+
+
+class Recorder:
+    """Fixed-capacity arrays, one row per cycle. When full, recording stops (and says so)."""
+
+    def __init__(self, bridge, capacity: int):
+        self.capacity = int(capacity)
+        self.n = 0
+        self.full = False
+        nq = sum(k.n for k in bridge.kins)
+        R, P = len(bridge.kins), len(bridge.pairs)
+        c = self.capacity
+        self.t = np.zeros(c)
+        self.q_cmd = np.zeros((c, nq))
+        self.q_meas = np.full((c, nq), np.nan)
+        self.t_d = np.zeros((c, R, 3))
+        self.r_d = np.zeros((c, R, 4))
+        self.state = np.zeros((c, P), dtype=np.int8)
+        self.force = np.zeros((c, P, 3))
+        self.master_pos = np.full((c, P, 3), np.nan)
+        self.step_us = np.zeros(c)
+        self.qp_ok = np.zeros(c, dtype=bool)
+        self.cols = bridge.qp.cols
+
+    def record(self, b) -> None:
+        i = self.n
+        if i >= self.capacity:
+            self.full = True
+            return
+        self.t[i] = b.now
+        for r, s in enumerate(self.cols):
+            self.q_cmd[i, s] = b.q_cmd[r]
+            snap = b.slave_snaps[r]
+            if snap is not None and snap.position.shape == (s.stop - s.start,):
+                self.q_meas[i, s] = snap.position
+            self.t_d[i, r] = b.t_d[r]
+            self.r_d[i, r] = b.r_d[r]
+        for p, pr in enumerate(b.pairs):
+            self.state[i, p] = int(pr.state)
+            self.force[i, p] = pr.force
+            if pr.snap is not None:
+                self.master_pos[i, p] = pr.snap.position
+        res = b.last_result
+        if res is not None:
+            self.step_us[i] = res.step_time_us
+            self.qp_ok[i] = res.ok
+        self.n = i + 1
+
+    # ------------------------------------------------------------------ after the run
+    def encoder_metrics(self, bridge, every: int = 1) -> dict:
+        """Tip positions and constraint distances (m) from the measured joints, every ``every``
+        recorded cycles. Uses the bridge's kinematics (call after the loop has stopped)."""
+        idx = np.arange(0, self.n, max(1, every))
+        kins, qp = bridge.kins, bridge.qp
+        tips = np.full((len(idx), len(kins), 3), np.nan)
+        dist = np.full((len(idx), qp.m), np.nan)
+        blocks = [(c, int(qp.row0[i]), np.zeros((c.rows, qp.n)), np.zeros(c.rows), np.zeros(c.rows))
+                  for i, c in enumerate(qp.constraints)]
+        for j, i in enumerate(idx):
+            q = self.q_meas[i]
+            if not np.isfinite(q).all():
+                continue
+            for r, (k, s) in enumerate(zip(kins, qp.cols)):
+                k.update(q[s])
+                tips[j, r] = k.t
+            for c, r0, Wc, wc, dc in blocks:
+                Wc[:] = 0.0
+                c.evaluate(kins, Wc, wc, dc)
+                dist[j, r0:r0 + c.rows] = dc
+        return {"idx": idx, "t": self.t[idx], "tips": tips, "dist": dist}
+
+
+def constraint_summary(qp, dist: np.ndarray) -> dict:
+    """``{name: {min_distance_mm, max_violation_mm, d_safe_mm, zone}}`` from distances (m) per row."""
+    out = {}
+    row = 0
+    for c in qp.constraints:
+        for r in range(c.rows):
+            name = c.names[r]
+            col = dist[:, row]
+            col = col[np.isfinite(col)]
+            if col.size == 0:
+                row += 1
+                continue
+            if c.zone == RESTRICTED:
+                viol = np.maximum(0.0, c.d_safe - col)
+            else:
+                viol = np.maximum(0.0, col - c.d_safe)
+            out[name] = {"min_distance_mm": round(float(col.min()) * 1e3, 4),
+                         "max_distance_mm": round(float(col.max()) * 1e3, 4),
+                         "max_violation_mm": round(float(viol.max()) * 1e3, 5),
+                         "d_safe_mm": round(c.d_safe * 1e3, 4), "zone": c.zone}
+            row += 1
+    return out
+
+
+def joint_limit_summary(bridge, q_meas: np.ndarray) -> dict:
+    out = {}
+    for jl in bridge.qp.joint_limits:
+        k, s = bridge.kins[jl.robot], bridge.qp.cols[jl.robot]
+        q = q_meas[:, s]
+        q = q[np.isfinite(q).all(axis=1)]
+        if len(q) == 0:
+            continue
+        margin = np.minimum(q - k.q_min, k.q_max - q)
+        out[jl.name] = {"min_margin": round(float(margin.min()), 6),
+                        "max_violation": round(float(max(0.0, -margin.min())), 9)}
+    return out
+
+
+def summarize_series(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"max": None, "rms": None, "final": None}
+    return {"max": float(x.max()), "rms": float(math.sqrt(float(np.mean(x * x)))), "final": float(x[-1])}

@@ -1,0 +1,77 @@
+"""Runs a ``Bridge`` on a clock: start devices, enable, loop at a fixed period, shut down.
+
+The same code runs on the real clock (the service, ``--realtime``) and on the simulated clock
+(tests and scenarios, deterministic and faster than real time).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable
+
+from .clock import RealClock, SimClock
+from .realtime import RealtimeSettings, apply as apply_realtime
+from .scheduler import Scheduler
+from .teleop import Bridge
+
+log = logging.getLogger("teleop_bridge")
+
+
+@dataclass
+class LoopConfig:
+    period_s: float = 0.001
+    overrun_fault_count: int = 10
+    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    simulated: bool = True
+
+
+class Runner:
+    """Owns the scheduler for one bridge. ``actions`` are (time, callable(bridge)) pairs run at
+    the first cycle at or after their time (operator commands in scripts and tests)."""
+
+    def __init__(self, bridge: Bridge, loop: LoopConfig, clock=None):
+        self.bridge = bridge
+        self.loop = loop
+        self.clock = clock or (SimClock(start=1.0) if loop.simulated else RealClock())
+        self.scheduler = Scheduler(self.clock, loop.period_s, loop.overrun_fault_count,
+                                   stats_capacity=200_000)
+        self.scheduler.on_overrun_storm = bridge.on_overrun_storm
+        self.applied = None
+        self.t_start = None
+
+    def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
+            progress_every_s: float = 0.5, enable: bool = True, should_stop=None):
+        b = self.bridge
+        b.lap = lambda i: self.scheduler.stats.lap(i)
+        b.startup()
+        if enable:
+            b.enable()
+        pending = sorted(actions, key=lambda a: a[0])
+        t0 = self.clock.now()
+        self.t_start = t0
+        next_progress = [progress_every_s]
+        stats_ref = self.scheduler
+
+        def step(k: int, now: float) -> bool:
+            el = now - t0
+            while pending and pending[0][0] <= el:
+                _, fn = pending.pop(0)
+                fn(b)
+            b.lap = stats_ref.stats.lap
+            b.step(k, now)
+            if progress is not None and el >= next_progress[0]:
+                next_progress[0] += progress_every_s
+                progress(el, duration)
+            return True
+
+        if not self.loop.simulated:
+            self.applied = apply_realtime(self.loop.realtime, log)
+        try:
+            stats = self.scheduler.run(step, duration=duration, should_stop=should_stop)
+        finally:
+            if self.applied is not None:
+                self.applied.restore()
+            b.shutdown()
+        if progress is not None:
+            progress(duration, duration)
+        return stats

@@ -1,0 +1,215 @@
+"""The bridge runtime on mock devices in simulated time: fault-injection matrix, clutch,
+scaling and registration, the follow ramp, and a short real-clock run."""
+import math
+
+import numpy as np
+import pytest
+
+from bridge.clock import RealClock, SimClock
+from bridge.recorder import Recorder
+from bridge.runtime import LoopConfig, Runner
+from bridge.teleop import Bridge, PairConfig, TeleopParams, TeleopState
+from controllers import quaternion as Q
+from controllers.qp import QPResult
+from drivers.mock import MockSlave, ScriptedMaster
+from sim_backends.scenes import dvrk_scene
+
+DT = 0.001
+T_FAULT = 1.0
+
+
+def make(events=None, trajectory=None, registration=None, scale=0.5, overruns=3, clock=None, duration=4.0):
+    sc = dvrk_scene()
+    t0, r0 = sc.home_targets()
+    clock = clock or SimClock(1.0)
+    T0 = clock.now()  # devices see clock time; scripts below are in run time (from 0)
+    slaves = [MockSlave(k.name, k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
+    masters = []
+    for i, r in enumerate(r0):
+        R = np.eye(3) if registration is None else registration
+        # the master's orientation maps onto the slave's: aligned from the start
+        rm = Q.mul(Q.conj(Q.from_matrix(R)), r)
+        traj = trajectory[i] if trajectory else (lambda t, rm=rm: (np.array([0.01 * math.sin(t), 0.0, 0.0]), rm))
+        ev = events[i] if events else [(0.0, "operator_present", True)]
+        masters.append(ScriptedMaster(f"MTM{i}", trajectory=(lambda t, f=traj: f(t - T0)),
+                                      events=[(T0 + te, f, v) for te, f, v in ev], clock=clock))
+    pairs = [PairConfig(f"pair{i}", m, i, scale=scale, R_registration=registration) for i, m in enumerate(masters)]
+    b = Bridge(sc, slaves, pairs, TeleopParams(period_s=DT))
+    b.recorder = Recorder(b, int(duration / DT) + 10)
+    runner = Runner(b, LoopConfig(period_s=DT, overrun_fault_count=overruns, simulated=not isinstance(clock, RealClock)), clock)
+    return b, runner, slaves, masters
+
+
+def cycle_of(b, t):
+    """Recorder row of the first cycle at or after run time t (s)."""
+    return int(np.searchsorted(b.recorder.t - b.recorder.t[0], t - 1e-9))
+
+
+def slave_commands_after(slave, t):
+    return [c for (tt, c) in slave.commands if tt >= t]
+
+
+FAULTS = [
+    # (device kind, index, fault, params, expected code, global fault?)
+    ("slave", 0, "stop", {}, "slave_stale", True),
+    ("slave", 1, "freeze", {}, "slave_stale", True),
+    ("slave", 0, "nan", {}, "slave_non_finite", True),
+    ("slave", 1, "fault", {}, "slave_fault", True),
+    ("slave", 0, "slow", {"delay_s": 0.004}, "overrun_storm", True),
+    ("master", 0, "nan", {}, "master_non_finite", True),
+    ("master", 1, "fault", {}, "master_fault", True),
+    ("master", 0, "slow", {"delay_s": 0.004}, "overrun_storm", True),
+    ("master", 0, "stop", {}, "master_stale", False),
+    ("master", 1, "freeze", {}, "master_stale", False),
+]
+
+
+@pytest.mark.parametrize("kind, idx, fault, params, code, is_global", FAULTS,
+                         ids=[f"{k}{i}-{f}" for k, i, f, *_ in FAULTS])
+def test_fault_matrix(kind, idx, fault, params, code, is_global):
+    b, runner, slaves, masters = make()
+    dev = (slaves if kind == "slave" else masters)[idx]
+    t_abs = runner.clock.now() + T_FAULT
+    dev.inject(fault, at=t_abs, duration=0.3, **params)
+    actions = [(2.0, lambda br: br.enable())] if is_global else []
+    runner.run(4.0, actions=actions)
+    rec = b.recorder
+    k0 = cycle_of(b, T_FAULT)
+    assert (rec.state[k0 - 1] == TeleopState.FOLLOWING).all()  # it was following before
+    bad = [e for e in b.events if e.level in ("fault", "warning") and e.t >= t_abs - 1e-9]
+    # one clear event, naming the device and the reason
+    first = [e for e in bad if e.t < t_abs + 0.5]
+    assert len(first) == 1, [e.as_dict() for e in bad]
+    assert first[0].code == code and first[0].message
+    assert first[0].source in (dev.name, "bridge")
+    # safe state within 3 cycles of the first cycle that delivers bad data (a freeze repeats, from
+    # the next cycle on, the genuine sample it froze on)
+    k_bad = k0 + (1 if fault == "freeze" else 0)
+    k_safe = cycle_of(b, first[0].t - runner.t_start)
+    assert k_safe - k_bad <= 2, (k_bad, k_safe)
+    p = idx if kind == "master" else None
+    if is_global:
+        # an overrun storm is known at the end of its last overrunning cycle: FAULT from the next
+        k_state = k_safe + (1 if code == "overrun_storm" else 0)
+        assert k_state - k_bad <= 3
+        assert (rec.state[k_state:k_state + 50] == TeleopState.FAULT).all()
+        assert np.all(rec.force[k_state:k_state + 50] == 0.0)
+        # slaves hold: every command after the fault is the same frozen, finite setpoint
+        for s in slaves:
+            cmds = slave_commands_after(s, first[0].t + 1e-9)
+            cmds = [c for c in cmds if c.heartbeat <= b.heartbeat and True]
+            held = [c.position for c in cmds[:50]]
+            assert held and all(np.all(np.isfinite(h)) for h in held)
+            assert all(np.array_equal(h, held[0]) for h in held)
+        # the masters got exactly zero force from then on
+        for m in masters:
+            after = [c for (tt, c) in m.commands if first[0].t + 1e-9 <= tt < first[0].t + 0.05]
+            assert after and all(np.all(c.force == 0.0) for c in after)
+    else:
+        assert (rec.state[k_safe:k_safe + 50, p] != TeleopState.FOLLOWING).all()
+        assert np.all(rec.force[k_safe:k_safe + 50, p] == 0.0)
+    # nothing derived from bad data: no non-finite command was ever sent
+    for s in slaves:
+        assert all(np.all(np.isfinite(c.position)) and np.all(np.isfinite(c.velocity)) for _, c in s.commands)
+    for m in masters:
+        assert all(np.all(np.isfinite(c.force)) for _, c in m.commands)
+    # recovery: re-enabled (global) or fresh again (pair) -> following at the end
+    assert (rec.state[rec.n - 1] == TeleopState.FOLLOWING).all(), [e.as_dict() for e in b.events]
+
+
+def test_fault_is_left_only_by_explicit_enable():
+    b, runner, slaves, masters = make()
+    slaves[0].inject("nan", at=runner.clock.now() + 0.5, duration=0.1)
+    runner.run(2.0)
+    assert b.state is TeleopState.FAULT  # the device recovered, the bridge did not by itself
+
+
+def test_qp_failures_hold_then_fault():
+    b, runner, slaves, masters = make()
+    real_step = b.qp.step
+    calls = {"n": 0}
+
+    def failing(qs, td, rd):
+        calls["n"] += 1
+        res = real_step(qs, td, rd)
+        if 1000 <= calls["n"] < 1100:
+            return QPResult(False, "time_limit", np.zeros(b.qp.n))
+        return res
+
+    b.qp.step = failing
+    runner.run(1.5)
+    faults = [e for e in b.events if e.level == "fault"]
+    assert len(faults) == 1 and faults[0].code == "qp_failures"
+    assert b.state is TeleopState.FAULT
+    assert b.qp_failures_total == b.scene.config.failures_to_fault
+
+
+def test_clutch_and_reengage_without_jump():
+    ev = [(0.0, "operator_present", True), (1.0, "clutch", True), (1.6, "clutch", False)]
+    # the hand keeps moving during the clutch: on release nothing may jump
+    r0 = dvrk_scene().home_targets()[1]
+    b2, runner2, slaves2, masters2 = make(events=[ev, ev], trajectory=[
+        (lambda t, r=r: (np.array([0.02 * t, 0.01 * math.sin(3 * t), 0.0]), r)) for r in r0])
+    runner2.run(3.0)
+    rec = b2.recorder
+    k_c, k_r = cycle_of(b2, 1.0), cycle_of(b2, 1.6)
+    assert (rec.state[k_c + 2:k_r - 2] == TeleopState.CLUTCHED).all()
+    assert (rec.state[k_r + 2:k_r + 500] == TeleopState.FOLLOWING).all()
+    assert np.all(rec.force[k_c + 2:k_r] == 0.0)
+    # the slave holds during the clutch
+    q = rec.q_cmd[k_c + 5:k_r - 2]
+    assert np.max(np.abs(q - q[0])) < 1e-6
+    # no jump in the slave command at release: per-cycle change stays small
+    dq = np.abs(np.diff(rec.q_cmd[k_r - 5:k_r + 200], axis=0)).max()
+    dq_follow = np.abs(np.diff(rec.q_cmd[k_c - 200:k_c - 5], axis=0)).max()
+    assert dq < 2.0 * dq_follow + 1e-5
+    # the desired pose right after release equals the slave's pose (re-captured references)
+    assert np.linalg.norm(rec.t_d[k_r + 1, 0] - rec.t_d[k_r - 2, 0]) < 1e-4
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0 / 3.0])
+def test_scaling_and_registration(scale):
+    """A master moving +10 mm along its x, registered with a 90 deg rotation about z, moves the
+    slave target by scale * 10 mm along world +y."""
+    Rz = Q.to_matrix(Q.from_axis_angle([0, 0, 1], math.pi / 2))
+    b0, *_ = make()
+    r0 = b0.scene.home_targets()[1]
+    rm = [Q.mul(Q.conj(Q.from_matrix(Rz)), r) for r in r0]
+
+    def traj(rm):
+        return lambda t: (np.array([0.01 * min(max(t - 1.5, 0.0), 1.0), 0.0, 0.0]), rm)
+
+    b, runner, *_ = make(trajectory=[traj(rm[0]), traj(rm[1])], registration=Rz, scale=scale)
+    runner.run(3.5)
+    rec = b.recorder
+    k1, k2 = cycle_of(b, 1.4), rec.n - 1
+    moved = rec.t_d[k2, 0] - rec.t_d[k1, 0]
+    assert np.allclose(moved, [0.0, 0.01 * scale, 0.0], atol=1e-6)
+
+
+def test_follow_start_is_ramped_not_stepped():
+    """The master starts 4 deg away from the slave's orientation: following starts (within the
+    5 deg tolerance) and the desired orientation moves there smoothly over many cycles."""
+    b0, *_ = make()
+    r0 = b0.scene.home_targets()[1]
+    tilt = Q.from_axis_angle([1, 0, 0], math.radians(4.0))
+    rm = [Q.mul(tilt, r) for r in r0]
+    b, runner, *_ = make(trajectory=[(lambda t, r=r: (np.zeros(3), r)) for r in rm])
+    runner.run(2.0)
+    rec = b.recorder
+    k = int(np.argmax(rec.state[:, 0] == TeleopState.FOLLOWING))
+    ang = np.array([Q.angle_between(rec.r_d[i, 0], r0[0]) for i in range(k - 1, k + 1500)])
+    assert ang[0] < 1e-6 and abs(ang[-1] - math.radians(4.0)) < 1e-4
+    steps = np.abs(np.diff(ang))
+    assert steps.max() < math.radians(4.0) / 50  # no step: at least ~50 cycles to get there
+    assert np.all(np.diff(ang) >= -1e-9)         # monotone
+
+
+def test_real_clock_loop_runs_and_reports_statistics():
+    b, runner, *_ = make(clock=RealClock(), overruns=1000, duration=0.5)
+    stats = runner.run(0.3)
+    s = stats.summary()
+    assert s["cycles"] + s["skipped_slots"] >= 280
+    assert s["lateness_us"]["median"] is not None and s["lateness_us"]["median"] >= 0.0
+    assert set(s["phases_us"]) >= {"read", "control", "write", "publish", "total"}
+    assert b.state in (TeleopState.FOLLOWING, TeleopState.ALIGNING)
