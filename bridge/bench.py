@@ -92,3 +92,49 @@ def _quadprog_time(qp) -> float:
     t = time.perf_counter()
     quadprog.solve_qp(P, -f, Cm, b, 0)
     return (time.perf_counter() - t) * 1e6
+
+
+def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
+    """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
+    (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
+    CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted."""
+    import os
+
+    from drivers.mock import MockSlave, ScriptedMaster
+    from sim_backends.scenes import infant_scene
+
+    from .clock import RealClock
+    from .realtime import RealtimeSettings, fifo_permitted
+    from .runtime import LoopConfig, Runner
+    from .teleop import Bridge, PairConfig, TeleopParams
+
+    runs = {"default": RealtimeSettings(freeze_gc=True)}
+    if fifo_permitted():
+        runs["fifo"] = RealtimeSettings(fifo_priority=80, cpu=(os.cpu_count() or 1) - 1, mlockall=True,
+                                        freeze_gc=True, cpu_dma_latency=True)
+    out = {}
+    for label, rt in runs.items():
+        sc = infant_scene()
+        clock = RealClock()
+        t0, r0 = sc.home_targets()
+        slaves = [MockSlave(k.name, k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
+        masters = [ScriptedMaster(f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
+                                  trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
+                                                                              0.01 * math.sin(0.5 * t)]), r)))
+                   for i, r in enumerate(r0)]
+        pairs = [PairConfig(f"p{i}", m, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
+        bridge = Bridge(sc, slaves, pairs, TeleopParams(period_s=period_s))
+        runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
+                                           simulated=False), clock)
+        stats = runner.run(seconds)
+        s = stats.summary()
+        cycles = s["cycles"]
+        out[label] = {
+            "cycles": cycles, "overruns": s["overruns"], "skipped_slots": s["skipped_slots"],
+            "overrun_pct": round(100.0 * s["overruns"] / max(1, cycles), 3),
+            "lateness_us": s["lateness_us"], "phases_us": s["phases_us"],
+            "settings": runner.applied.as_dict() if runner.applied else {},
+            "final_state": bridge.state.name,
+            "qp_failures": bridge.qp_failures_total,
+        }
+    return out

@@ -36,6 +36,7 @@ class Recorder:
         self.master_pos = np.full((c, P, 3), np.nan)
         self.step_us = np.zeros(c)
         self.qp_ok = np.zeros(c, dtype=bool)
+        self.qp_daqp = np.zeros(c, dtype=bool)
         self.cols = bridge.qp.cols
 
     def record(self, b) -> None:
@@ -60,6 +61,7 @@ class Recorder:
         if res is not None:
             self.step_us[i] = res.step_time_us
             self.qp_ok[i] = res.ok
+            self.qp_daqp[i] = res.solver == "daqp"
         self.n = i + 1
 
     # ------------------------------------------------------------------ after the run
@@ -124,9 +126,11 @@ def joint_limit_summary(bridge, q_meas: np.ndarray) -> dict:
     return out
 
 
-def summarize_series(x: np.ndarray) -> dict:
+def summarize_series(x: np.ndarray, final_window: int = 250) -> dict:
+    """max, rms and final (mean over the last ``final_window`` samples: hand tremor averaged out)."""
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
     if x.size == 0:
         return {"max": None, "rms": None, "final": None}
-    return {"max": float(x.max()), "rms": float(math.sqrt(float(np.mean(x * x)))), "final": float(x[-1])}
+    return {"max": float(x.max()), "rms": float(math.sqrt(float(np.mean(x * x)))),
+            "final": float(np.mean(x[-final_window:]))}

@@ -182,6 +182,7 @@ class Bridge:
             if getattr(dev, "n_joints", k.n) != k.n:
                 raise ValueError(f"slave {dev.name}: {dev.n_joints} joints, robot {k.name} has {k.n}")
         self.slaves = list(slaves)
+        scene.config.dt = p.period_s
         self.qp = scene.make_qp()
         self.pairs = [_Pair(c, p) for c in pairs]
         robots_paired = [c.robot for c in pairs]
@@ -516,7 +517,7 @@ class Bridge:
             # A failed step commands zero velocity (hold) at once; only a run of them is a FAULT.
             self.qp_failures += 1
             self.qp_failures_total += 1
-            if self.qp_failures >= self.scene.config.failures_to_fault:
+            if self.qp_failures >= self.params.qp_failures_to_fault:
                 return self.fault("controller", "qp_failures", f"{self.qp_failures} QP failures in a row "
                                   f"(last: {res.status})")
             for qd in self.qdot:

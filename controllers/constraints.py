@@ -106,9 +106,13 @@ class Constraint:
 
     robots: tuple[int, ...] = ()
 
-    def bind(self, cols: Sequence[slice]) -> None:
-        """Called once by the QP with each robot's column slice."""
+    def bind(self, cols: Sequence[slice], slack: np.ndarray | None = None, scale: np.ndarray | None = None) -> None:
+        """Called once by the QP with each robot's column slice, and views where ``evaluate``
+        writes each row's slack g (>= 0 when the constraint holds; d - d_safe or d_safe - d for
+        planes, D - D_safe or D_safe - D for squared distances) and its row scale sigma."""
         self.cols = list(cols)
+        self._slack = np.zeros(self.rows) if slack is None else slack
+        self._scale = np.ones(self.rows) if scale is None else scale
 
     def evaluate(self, kins, W: np.ndarray, w: np.ndarray, dist: np.ndarray) -> None:
         """Fill ``W`` (rows x n_total, zeroed outside this constraint's robots), ``w`` and the
@@ -119,12 +123,15 @@ class Constraint:
                     W: np.ndarray, w: np.ndarray) -> None:
         """Finish one row whose J_h has been written into W[0] (unscaled)."""
         zeta_safe = zeta - self.d_safe_rate_h(h_safe)
+        self._scale[0] = scale
         if self.zone == RESTRICTED:
             W[0] *= -1.0 / scale
             w[0] = (self.eta_d * (h - h_safe) + zeta_safe) / scale
+            self._slack[0] = h - h_safe
         else:
             W[0] *= 1.0 / scale
             w[0] = (self.eta_d * (h_safe - h) - zeta_safe) / scale
+            self._slack[0] = h_safe - h
 
     def d_safe_rate_h(self, h_safe: float) -> float:
         return 0.0 if self.d_safe_rate == 0.0 else 2.0 * self.d_safe * self.d_safe_rate
@@ -189,6 +196,10 @@ class PointPlane(Constraint):
         dist[:] = d
         cols = self.cols[self.point.robot]
         d -= self.d_safe
+        if self.zone == RESTRICTED:
+            self._slack[:] = d
+        else:
+            np.negative(d, out=self._slack)
         d *= self.eta_d
         if self.zone == RESTRICTED:
             W[:, cols] = self._negN @ J6[:3]
@@ -276,10 +287,13 @@ class PointLine(Constraint):
         W[0, self.cols[self.line.robot]] = g6 @ k.J6_shaft
         h_safe = ds * ds
         zeta_safe = zeta - self.d_safe_rate_h(h_safe)
+        self._scale[0] = scale
         if self.zone == RESTRICTED:
             w[0] = (self.eta_d * (D - h_safe) + zeta_safe) / scale
+            self._slack[0] = D - h_safe
         else:
             w[0] = (self.eta_d * (h_safe - D) - zeta_safe) / scale
+            self._slack[0] = h_safe - D
 
     @property
     def _point_moving(self) -> bool:

@@ -38,6 +38,9 @@ from .constraints import Constraint, JointLimits
 
 _S = osqp.SolverStatus
 OSQP_INFTY = 1e30
+# Bound on |d2 g / dq2| for every row here (g in m or m^2, q in rad or m): about 10x the largest
+# curvature of a tip or shaft distance of these arms. Caps the drift compensation (see below).
+DRIFT_CURVATURE_BOUND = 10.0
 _STATUS_NAMES = {_S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
                  _S.OSQP_DUAL_INFEASIBLE: "unbounded", _S.OSQP_DUAL_INFEASIBLE_INACCURATE: "unbounded",
                  _S.OSQP_MAX_ITER_REACHED: "max_iterations", _S.OSQP_TIME_LIMIT_REACHED: "time_limit",
@@ -75,14 +78,16 @@ class QPConfig:
     lambdas: Sequence[Sequence[float]] | None = None  # Lambda diagonal per robot
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
+    relaxation: float = 1.8                 # OSQP over-relaxation; 1.8 halves iterations on active sets
     max_iter: int = 150                     # then the DAQP fallback (bounded step time)
     time_limit_s: float = 0.0               # 0 = no limit
     # Tightening of w (distance-rate units, m/s or rad/s) so ADMM's tolerance cannot cross a hard
     # constraint; it moves a VFI's resting boundary inwards by margin/eta_d (20 um at eta_d = 1/s).
     margin: float = 2e-5
     tolerance: float = 1e-6                 # certified max violation of W qdot <= w
-    failures_to_fault: int = 5              # used by the bridge
     fallback: bool = True                   # DAQP on the same problem when OSQP does not converge
+    dt: float = 0.001                       # s, control period (for the drift compensation)
+    drift_compensation: bool = True         # tighten each VFI row by last step's linearisation drift
 
     def validate(self, n_robots: int) -> None:
         if not 0.0 <= self.alpha <= 1.0:
@@ -141,8 +146,11 @@ class TeleopQP:
         self.weights = config.robot_weights(self.N)
         self.joint_limits = [c for c in constraints if isinstance(c, JointLimits)]
         self.constraints = [c for c in constraints if not isinstance(c, JointLimits)]
-        for c in self.constraints:
-            c.bind(self.cols)
+        m_rows = np.cumsum([0] + [c.rows for c in self.constraints])
+        self._slack_all = np.zeros(int(m_rows[-1]))
+        self._scale_all = np.ones(int(m_rows[-1]))
+        for i, c in enumerate(self.constraints):
+            c.bind(self.cols, self._slack_all[m_rows[i]:m_rows[i + 1]], self._scale_all[m_rows[i]:m_rows[i + 1]])
         lam = config.lambdas or [[0.0] * s for s in sizes]
         if len(lam) != self.N or any(len(l) != s for l, s in zip(lam, sizes)):
             raise ValueError("lambdas must give one value per joint of each robot")
@@ -158,6 +166,19 @@ class TeleopQP:
         self.names: list[str] = [nm for c in self.constraints for nm in c.names]
         self.kinds: list[str] = [c.kind for c in self.constraints for _ in range(c.rows)]
         self.d_safe = np.array([c.d_safe for c in self.constraints for _ in range(c.rows)])
+        # Per-row slack and scale written by the constraints (for the drift compensation).
+        self._slack = self._slack_all
+        self._scale = self._scale_all
+        self._one_minus_eta_dt = 1.0 - config.dt * np.array([c.eta_d for c in self.constraints
+                                                               for _ in range(c.rows)])
+        self._drift_a = None
+        self._drift_b = None
+        # Segment-segment distances are only piecewise smooth (closest points jump between the
+        # ends of an overlap near parallelism), so a one-step prediction can miss by a first-order
+        # amount there: those rows keep the plain VFI. Planes, points and lines are smooth.
+        self._drift_rows = np.array([0.0 if c.kind == "line_line" else 1.0 for c in self.constraints
+                                     for _ in range(c.rows)])
+        self._q_prev = np.zeros(self.n)
         self.W = np.zeros((self.m, self.n))
         self.w = np.zeros(self.m)
         self.dist = np.zeros(self.m)
@@ -166,6 +187,8 @@ class TeleopQP:
         self.lb = np.zeros(self.n)
         self.ub = np.zeros(self.n)
         self.v_max = np.concatenate([k.v_max for k in self.kins])
+        # a joint step longer than 1.5 periods at full speed is a jump (re-enable), not a step
+        self._dq_jump2 = float((1.5 * config.dt) ** 2 * (self.v_max @ self.v_max))
         # Joint limits as bound vectors over all joints (no limits: the velocity bound alone).
         self._qall = np.zeros(self.n)
         self._jl_min = np.full(self.n, -1e9)
@@ -212,7 +235,7 @@ class TeleopQP:
         self.solver.setup(Pcsc, self.f, Acsc, self.l, self.u, verbose=False, polishing=False,
                           eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
                           time_limit=config.time_limit_s if config.time_limit_s > 0 else 1e10,
-                          warm_starting=True,
+                          warm_starting=True, alpha=config.relaxation,
                           adaptive_rho_interval=25, check_termination=10)
         # The extension object behind the wrapper: its update/solve skip the wrapper's per-call
         # copies and warnings (about 3x cheaper). Fall back to the public API if it changes.
@@ -270,12 +293,14 @@ class TeleopQP:
         W.fill(0.0)
         for c, Wc, wc, dc in self._Wviews:
             c.evaluate(self.kins, Wc, wc, dc)
+        for i, k in enumerate(self.kins):
+            self._qall[self.cols[i]] = k.q
+        if cfg.drift_compensation and self.m:
+            self._compensate_drift()
         # Joint-limit VFI rows and velocity limits, all robots at once:
         # max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), and a joint
         # already beyond a limit moves back no faster than its velocity limit.
         lb, ub, qall = self.lb, self.ub, self._qall
-        for i, k in enumerate(self.kins):
-            qall[self.cols[i]] = k.q
         np.subtract(self._jl_min, qall, out=lb)
         lb *= self._jl_eta
         np.clip(lb, -self.v_max, self.v_max, out=lb)
@@ -349,6 +374,40 @@ class TeleopQP:
         us = (time.perf_counter() - t) * 1e6
         x = np.asarray(x, dtype=float)
         return x, bool(exitflag == 1 and np.isfinite(x).all()), us
+
+    def _compensate_drift(self) -> None:
+        """Discrete-time correction of the VFI rows (see README, "Why the plain VFI leaks").
+
+        Each row keeps the slack g >= 0 of its constraint (g = h - h_safe, or h_safe - h for a
+        safe zone; h = d for planes, d**2 otherwise) through g_dot >= -eta_d g. A 1 ms step moves
+        along the linearisation, so g falls short of its first-order prediction by about
+        1/2 dq^T (d2g/dq2) dq every step; eta_d g pulls back only eta_d*dt of the excess per step,
+        so with eta_d = 1/s the drift settles at drift/(eta_d dt), half a millimetre on an entry
+        sphere. Here the shortfall of the last step, measured along the actual joint displacement,
+        tightens the row by shortfall/dt: the part of the residual zeta that discretisation adds.
+        It only ever tightens, is capped at DRIFT_CURVATURE_BOUND * |dq|^2 (a kink of a segment
+        distance is not drift), and is skipped after a jump in q (re-enable).
+        """
+        g, sigma, dt = self._slack, self._scale, self.config.dt
+        w = self.w
+        # first-order prediction of the next slack: g + sigma (dt w - W dq) - dt eta g
+        b_next = g * self._one_minus_eta_dt + sigma * dt * w
+        if self._drift_a is not None:
+            dq = self._qall - self._q_prev
+            dq2 = float(dq @ dq)
+            if dq2 <= self._dq_jump2:
+                short = self._drift_b - self._drift_a @ dq
+                short -= g
+                # Second-order drift is at most curvature * |dq|^2; a larger shortfall is a kink of
+                # the distance (closest points switching on parallel shafts), not drift: cap it.
+                np.clip(short, 0.0, DRIFT_CURVATURE_BOUND * dq2, out=short)
+                short *= self._drift_rows  # smooth distances only (see __init__)
+                short /= sigma
+                short *= 1.0 / dt
+                w -= short
+        self._drift_a = sigma[:, None] * self.W
+        self._drift_b = b_next
+        np.copyto(self._q_prev, self._qall)
 
     def _solve(self):
         """Update the numeric data in place and solve; returns (x copy, status, iterations, us)."""

@@ -141,7 +141,7 @@ def test_qp_failures_hold_then_fault():
     faults = [e for e in b.events if e.level == "fault"]
     assert len(faults) == 1 and faults[0].code == "qp_failures"
     assert b.state is TeleopState.FAULT
-    assert b.qp_failures_total == b.scene.config.failures_to_fault
+    assert b.qp_failures_total == b.params.qp_failures_to_fault
 
 
 def test_clutch_and_reengage_without_jump():

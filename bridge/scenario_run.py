@@ -1,0 +1,131 @@
+"""Run a simulated scenario through the bridge and summarise it (``teleop-bridge run``)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_backends import scenarios as S
+
+from .clock import RealClock, SimClock
+from .recorder import Recorder, constraint_summary, joint_limit_summary, summarize_series
+from .runtime import LoopConfig, Runner
+from .teleop import Bridge, PairConfig, TeleopParams, TeleopState
+
+
+@dataclass
+class RunResult:
+    scenario: S.Scenario
+    bridge: Bridge
+    stats: object
+    summary: dict
+    metrics: dict
+
+
+def run_scenario(name: str, beta: float | None = None, duration: float | None = None, realtime: bool = False,
+                 loop: LoopConfig | None = None, sim: S.SimOptions | None = None, controller: dict | None = None,
+                 teleop: dict | None = None, progress=None, on_event=None) -> RunResult:
+    """Build scenario ``name``, run it on the simulated (or real) clock, summarise from encoders."""
+    loop = loop or LoopConfig()
+    loop.simulated = not realtime
+    clock = RealClock() if realtime else SimClock(start=1.0)
+    kw = dict(opt=sim or S.SimOptions(), period_s=loop.period_s, clock=clock, t0=clock.now() + 0.05)
+    if beta is not None:
+        kw["beta"] = beta
+    for key, val in (controller or {}).items():
+        kw[key] = val
+    scn = S.build(name, **kw)
+    if duration is None:
+        duration = scn.duration_s
+    params = TeleopParams(period_s=loop.period_s, **(teleop or {}))
+    bridge = Bridge(scn.scene, scn.slaves, [PairConfig(**p) for p in scn.pairs], params, on_event=on_event)
+    bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
+    runner = Runner(bridge, loop, clock)
+    # the scripts start at t0; start the loop there too so operator time and run time agree
+    clock.sleep_until(kw["t0"])
+    stats = runner.run(duration, progress=progress)
+    metrics = bridge.recorder.encoder_metrics(bridge)
+    summary = summarize(scn, bridge, stats, metrics, duration, realtime)
+    return RunResult(scn, bridge, stats, summary, metrics)
+
+
+def summarize(scn: S.Scenario, b: Bridge, stats, metrics: dict, duration: float, realtime: bool) -> dict:
+    rec = b.recorder
+    n = rec.n
+    s = stats.summary()
+    running = (rec.state[:n] >= TeleopState.ALIGNING).all(axis=1) & (rec.state[:n] != TeleopState.FAULT).all(axis=1)
+    robots = {}
+    for r, k in enumerate(b.kins):
+        err = np.linalg.norm(metrics["tips"][:, r] - rec.t_d[metrics["idx"], r], axis=1)
+        err = err[running[metrics["idx"]]]
+        te = summarize_series(err * 1e3)
+        robots[k.name] = {"tracking_error_mm": {key: (None if v is None else round(v, 4)) for key, v in te.items()}}
+    masters = {}
+    for p, pr in enumerate(b.pairs):
+        f = np.linalg.norm(rec.force[:n, p], axis=1)
+        fs = summarize_series(f)
+        masters[pr.master.name] = {"pair": pr.name, "force_N": {"max": round(fs["max"] or 0.0, 4),
+                                                                "rms": round(fs["rms"] or 0.0, 4)}}
+    cons = constraint_summary(b.qp, metrics["dist"][running[metrics["idx"]]])
+    jl = joint_limit_summary(b, rec.q_meas[:n][running])
+    step = rec.step_us[:n][running]
+    loop = {
+        "step_time_us": {"median": _r(np.median(step)), "p99": _r(np.percentile(step, 99)), "max": _r(step.max())}
+        if step.size else None,
+        "cycle_total_us": s["phases_us"]["total"],
+        "overruns": s["overruns"], "skipped_slots": s["skipped_slots"],
+        "lateness_us": s["lateness_us"] if realtime else None,
+    }
+    faults = [e.as_dict() for e in b.events if e.level in ("fault", "warning")]
+    return {
+        "scenario": scn.name, "beta": float(scn.scene.config.beta), "cycles": int(s["cycles"]),
+        "period_s": b.dt, "duration_s": duration, "realtime": realtime,
+        "parameters": {"alpha": scn.scene.config.alpha, "eta": scn.scene.config.eta,
+                       "eta_d": sorted({c.eta_d for c in b.qp.constraints}),
+                       "scale": scn.meta.get("scale")},
+        "loop": loop,
+        "qp": {"failures": b.qp_failures_total, "daqp_fallbacks": int(rec.qp_daqp[:n].sum())},
+        "robots": robots, "constraints": cons, "joint_limits": jl, "masters": masters,
+        "faults": faults, "final_state": b.state.name,
+        "events": [e.as_dict() for e in b.events],
+    }
+
+
+def _r(x):
+    return None if x is None else round(float(x), 1)
+
+
+def summary_table(summary: dict) -> str:
+    """A terminal table of the main results."""
+    lines = [f"scenario {summary['scenario']}  beta {summary['beta']}  {summary['cycles']} cycles "
+             f"at {1.0 / summary['period_s']:.0f} Hz  final state {summary['final_state']}"]
+    st = summary["loop"]["step_time_us"]
+    if st:
+        lines.append(f"control step (kinematics + constraints + QP): median {st['median']} us, "
+                     f"p99 {st['p99']} us, max {st['max']} us; overruns {summary['loop']['overruns']}")
+    lines.append("")
+    lines.append(f"{'robot':<10}{'tracking error max':>20}{'rms':>10}{'final':>10}  (mm, from encoders)")
+    for name, r in summary["robots"].items():
+        t = r["tracking_error_mm"]
+        lines.append(f"{name:<10}{_f(t['max']):>20}{_f(t['rms']):>10}{_f(t['final']):>10}")
+    lines.append("")
+    lines.append(f"{'constraint':<28}{'min distance':>14}{'d_safe':>9}{'max violation':>15}  (mm)")
+    for name, c in summary["constraints"].items():
+        lines.append(f"{name:<28}{c['min_distance_mm']:>14.3f}{c['d_safe_mm']:>9.3f}{c['max_violation_mm']:>15.5f}")
+    for name, c in summary["joint_limits"].items():
+        lines.append(f"{name:<28}{'margin ' + format(c['min_margin'], '.4f'):>14}{'':>9}{c['max_violation']:>15.5f}")
+    lines.append("")
+    lines.append(f"{'master':<10}{'force max':>12}{'rms':>10}  (N)")
+    for name, m in summary["masters"].items():
+        lines.append(f"{name:<10}{m['force_N']['max']:>12.3f}{m['force_N']['rms']:>10.3f}")
+    if summary["faults"]:
+        lines.append("")
+        lines.append("faults and warnings:")
+        for e in summary["faults"]:
+            lines.append(f"  t={e['t']:.3f}s {e['level']} {e['source']}: {e['message']}")
+    return "\n".join(lines)
+
+
+def _f(x):
+    return "-" if x is None else f"{x:.3f}"
