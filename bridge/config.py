@@ -75,6 +75,7 @@ _CONTROLLER = {
     "time_limit_s": _num(0.0, 0.1),
     "entry_radius": _num(0.0, 0.05, lo_open=True),
     "transfers": _num(1, 3, integer=True),
+    "drift_compensation": _BOOL,
 }
 _TELEOP = {
     "alignment_tolerance_deg": _num(0.0, 90.0, lo_open=True),

@@ -37,6 +37,7 @@ class Runner:
                                    stats_capacity=200_000)
         self.scheduler.on_overrun_storm = bridge.on_overrun_storm
         self.applied = None
+        self.applied_settings: dict = {}
         self.t_start = None
 
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
@@ -66,6 +67,7 @@ class Runner:
 
         if not self.loop.simulated:
             self.applied = apply_realtime(self.loop.realtime, log)
+            self.applied_settings = self.applied.as_dict()  # what took effect (restore() undoes it)
         try:
             stats = self.scheduler.run(step, duration=duration, should_stop=should_stop)
         finally:

@@ -36,6 +36,21 @@ from drivers.base import (Lifecycle, MasterCommand, MasterDevice, MasterSnapshot
                           SlaveDevice, SlaveSnapshot)
 
 
+def _finite(*arrays: np.ndarray) -> bool:
+    """All entries finite (a NaN or inf anywhere makes the sum non-finite)."""
+    return all(math.isfinite(float(a.sum())) for a in arrays)
+
+
+def _rotate_into_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R(q)^T v for a unit quaternion q = (w, x, y, z): a base-frame vector in the body frame."""
+    w, x, y, z = (q / math.sqrt(float(q @ q))).tolist()
+    a, b, c = v.tolist()
+    # t = 2 (q_v x v) with q conjugated, then v + w t + q_v x t (q_v negated for the inverse)
+    tx, ty, tz = 2.0 * (-y * c + z * b), 2.0 * (-z * a + x * c), 2.0 * (-x * b + y * a)
+    return np.array([a + w * tx + (-y * tz + z * ty), b + w * ty + (-z * tx + x * tz),
+                     c + w * tz + (-x * ty + y * tx)])
+
+
 class TeleopState(enum.IntEnum):
     DISABLED = 0
     ENABLING = 1
@@ -371,19 +386,18 @@ class Bridge:
                 return self.fault(dev.name, "slave_fault", f"slave reports FAULT ({dev.status.message or 'no detail'})")
             if snap.state is not OperatingState.ENABLED:
                 return self.fault(dev.name, "slave_not_enabled", f"slave is {snap.state.value}")
-            if not (np.isfinite(snap.position).all() and np.isfinite(snap.velocity).all()):
+            if not _finite(snap.position, snap.velocity):
                 return self.fault(dev.name, "slave_non_finite", "non-finite joint state")
             if snap.position.shape != self.q_cmd[i].shape:
                 return self.fault(dev.name, "slave_shape", f"{snap.position.shape} joint values, expected {self.q_cmd[i].shape}")
             err = np.abs(snap.position - self.q_cmd[i])
-            if np.any(err > self.track_limit[i]):
+            if (err > self.track_limit[i]).any():
                 j = int(np.argmax(err - self.track_limit[i]))
                 return self.fault(dev.name, "tracking_error", f"joint {j + 1} is {err[j]:.4f} from its setpoint "
                                   f"(limit {self.track_limit[i][j]:.4f})")
         for pr in self.pairs:
             snap = pr.snap
-            if snap is not None and snap.stamp > 0.0 and not (np.isfinite(snap.position).all()
-                                                              and np.isfinite(snap.orientation).all()):
+            if snap is not None and snap.stamp > 0.0 and not _finite(snap.position, snap.orientation):
                 return self.fault(pr.master.name, "master_non_finite", "non-finite master pose")
             if snap is not None and snap.state is OperatingState.FAULT:
                 return self.fault(pr.master.name, "master_fault", f"master reports FAULT ({pr.master.status.message})")
@@ -404,8 +418,7 @@ class Bridge:
         if snap is None or snap.stamp <= 0.0:
             return False
         limit = self.params.master_timeout_cycles * self.dt - 0.5 * self.dt
-        return (now - snap.stamp) <= limit and bool(np.isfinite(snap.position).all()
-                                                     and np.isfinite(snap.orientation).all())
+        return (now - snap.stamp) <= limit and _finite(snap.position, snap.orientation)
 
     def _check_enabling(self, now: float) -> None:
         ready = True
@@ -552,8 +565,8 @@ class Bridge:
             if pr.state is not TeleopState.FOLLOWING or not np.isfinite(f).all():
                 f = np.zeros(3)
             # Eq. (7) gives the force in the master base frame; CRTK body/servo_cf wants the body frame.
-            if pr.snap is not None and np.isfinite(pr.snap.orientation).all() and f.any():
-                f = Q.to_matrix(pr.snap.orientation).T @ f
+            if pr.snap is not None and f.any() and _finite(pr.snap.orientation):
+                f = _rotate_into_body(pr.snap.orientation, f)
             pr.command = MasterCommand(force=f, torque=np.zeros(3), heartbeat=hb)
             try:
                 pr.master.write(now, pr.command)

@@ -87,6 +87,12 @@ class ScheduledFault:
 
 def _copy_snapshot(snap):
     """Copy of a snapshot dataclass with its arrays copied (callers may not alias our state)."""
+    if type(snap) is SlaveSnapshot:  # the per-cycle path: direct, no reflection
+        return SlaveSnapshot(snap.stamp, snap.position.copy(), snap.velocity.copy(), snap.state,
+                             snap.is_homed, snap.seq)
+    if type(snap) is MasterSnapshot:
+        return MasterSnapshot(snap.stamp, snap.position.copy(), snap.orientation.copy(), snap.clutch,
+                              snap.operator_present, snap.gripper, snap.state, snap.seq)
     arrays = {f.name: getattr(snap, f.name).copy() for f in fields(snap)
               if isinstance(getattr(snap, f.name), np.ndarray)}
     return replace(snap, **arrays)
@@ -148,6 +154,12 @@ class FaultInjector:
 
     def _deliver(self, now: float):
         """One read: apply slow / stop / freeze / nan to a fresh sample and number it."""
+        if not self._faults:  # nothing injected: the fast path
+            snap = self._fresh_snapshot(now)
+            self._seq += 1
+            snap.seq = self._seq
+            self._last_snapshot = snap
+            return _copy_snapshot(snap)
         slow = self.fault_active("slow", now)
         if slow is not None and self.clock is not None:
             self.clock.consume(float(slow.params["delay_s"]))
@@ -257,7 +269,8 @@ class _EmulatedStateMachine(FaultInjector):
 
 
 def _all_finite(*arrays: np.ndarray) -> bool:
-    return all(bool(np.all(np.isfinite(a))) for a in arrays)
+    # a NaN or inf anywhere makes the sum non-finite (one reduction per array, no temporaries)
+    return all(math.isfinite(float(np.sum(a))) for a in arrays)
 
 
 class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
