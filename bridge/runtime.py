@@ -67,7 +67,11 @@ class Runner:
 
         if not self.loop.simulated:
             self.applied = apply_realtime(self.loop.realtime, log)
-            self.applied_settings = self.applied.as_dict()  # what took effect (restore() undoes it)
+        else:
+            # Simulated time needs no privileges, but the loop runs the same way: gc frozen and
+            # off (a generation-2 collection over the devices' histories takes tens of ms).
+            self.applied = apply_realtime(RealtimeSettings(freeze_gc=self.loop.realtime.freeze_gc), log)
+        self.applied_settings = self.applied.as_dict()  # what took effect (restore() undoes it)
         try:
             stats = self.scheduler.run(step, duration=duration, should_stop=should_stop)
         finally:
