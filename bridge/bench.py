@@ -98,8 +98,6 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
     """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
     (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
     CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted."""
-    import os
-
     from drivers.mock import MockSlave, ScriptedMaster
     from sim_backends.scenes import infant_scene
 
@@ -110,8 +108,7 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
 
     runs = {"default": RealtimeSettings(freeze_gc=True)}
     if fifo_permitted():
-        runs["fifo"] = RealtimeSettings(fifo_priority=80, cpu=(os.cpu_count() or 1) - 1, mlockall=True,
-                                        freeze_gc=True, cpu_dma_latency=True)
+        runs["fifo"] = RealtimeSettings.recommended()
     out = {}
     for label, rt in runs.items():
         sc = infant_scene()

@@ -39,6 +39,7 @@ def _progress_printer(stream=sys.stderr):
 
 def _run(args) -> int:
     from . import config as C
+    from .realtime import RealtimeSettings
 
     try:
         cfg = C.load(args.config) if args.config else C.RunConfig()
@@ -59,6 +60,10 @@ def _run(args) -> int:
         cfg.duration_s = args.duration
     if args.realtime:
         cfg.realtime = True
+    if cfg.realtime and cfg.loop.realtime == RealtimeSettings():
+        # No [loop.realtime] section: use the settings that hold 1 kHz on these machines; each
+        # is applied only when permitted (a log line says which were not).
+        cfg.loop.realtime = RealtimeSettings.recommended()
 
     from .plots import plot_run
     from .scenario_run import run_scenario, summary_table
@@ -143,13 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="teleop-bridge: %(message)s")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
-        args = parser.parse_args(["run", *(argv or [])]) if argv == [] or argv is None and len(sys.argv) == 1 else args
-        if not getattr(args, "func", None):
-            parser.print_help()
-            return 2
+        parser.print_help()
+        return 2
     return args.func(args)
 
 

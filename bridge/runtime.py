@@ -40,6 +40,14 @@ class Runner:
         self.applied_settings: dict = {}
         self.t_start = None
 
+    def telemetry(self) -> dict:
+        """The bridge's snapshot plus the loop's timing statistics (off the hot path)."""
+        out = self.bridge.telemetry()
+        s = self.scheduler.stats.summary()
+        out["loop"] = {"cycles": s["cycles"], "overruns": s["overruns"], "lateness_us": s["lateness_us"],
+                       "phases_us": s["phases_us"], "settings": self.applied_settings}
+        return out
+
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
             progress_every_s: float = 0.5, enable: bool = True, should_stop=None):
         b = self.bridge

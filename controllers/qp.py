@@ -187,6 +187,7 @@ class TeleopQP:
         self.lb = np.zeros(self.n)
         self.ub = np.zeros(self.n)
         self.v_max = np.concatenate([k.v_max for k in self.kins])
+        self._neg_v_max = -self.v_max
         # a joint step longer than 1.5 periods at full speed is a jump (re-enable), not a step
         self._dq_jump2 = float((1.5 * config.dt) ** 2 * (self.v_max @ self.v_max))
         # Joint limits as bound vectors over all joints (no limits: the velocity bound alone).
@@ -301,12 +302,16 @@ class TeleopQP:
         # max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), and a joint
         # already beyond a limit moves back no faster than its velocity limit.
         lb, ub, qall = self.lb, self.ub, self._qall
+        # (np.clip costs several microseconds on small arrays; minimum/maximum pairs do not)
+        vmax, nvmax = self.v_max, self._neg_v_max
         np.subtract(self._jl_min, qall, out=lb)
         lb *= self._jl_eta
-        np.clip(lb, -self.v_max, self.v_max, out=lb)
+        np.maximum(lb, nvmax, out=lb)
+        np.minimum(lb, vmax, out=lb)
         np.subtract(self._jl_max, qall, out=ub)
         ub *= self._jl_eta
-        np.clip(ub, -self.v_max, self.v_max, out=ub)
+        np.minimum(ub, vmax, out=ub)
+        np.maximum(ub, nvmax, out=ub)
         m = self.m
         Ax = W.ravel()[self._aidx_w]
         self._Ax[self._ax_w] = Ax
@@ -400,7 +405,8 @@ class TeleopQP:
                 short -= g
                 # Second-order drift is at most curvature * |dq|^2; a larger shortfall is a kink of
                 # the distance (closest points switching on parallel shafts), not drift: cap it.
-                np.clip(short, 0.0, DRIFT_CURVATURE_BOUND * dq2, out=short)
+                np.maximum(short, 0.0, out=short)
+                np.minimum(short, DRIFT_CURVATURE_BOUND * dq2, out=short)
                 short *= self._drift_rows  # smooth distances only (see __init__)
                 short /= sigma
                 short *= 1.0 / dt
@@ -424,9 +430,12 @@ class TeleopQP:
 
     def _violation(self, x: np.ndarray) -> float:
         """Worst violation of W x <= w and lb <= x <= ub (0 if none)."""
-        v = (self.W @ x - self.w).max() if self.m else 0.0
-        b = np.maximum(x - self.ub, self.lb - x).max()
-        return max(float(v), float(b), 0.0)
+        v = 0.0
+        if self.m:
+            Wx = self.W @ x
+            Wx -= self.w
+            v = float(Wx.max())
+        return max(v, float((x - self.ub).max()), float((self.lb - x).max()), 0.0)
 
     def _certify(self, x: np.ndarray) -> float:
         """Largest s in [0, 1] with s*x feasible, where rows allow it (w >= 0 there)."""

@@ -213,3 +213,14 @@ def test_real_clock_loop_runs_and_reports_statistics():
     assert s["lateness_us"]["median"] is not None and s["lateness_us"]["median"] >= 0.0
     assert set(s["phases_us"]) >= {"read", "control", "write", "publish", "total"}
     assert b.state in (TeleopState.FOLLOWING, TeleopState.ALIGNING)
+
+
+def test_telemetry_exposes_state_and_loop_timing():
+    b, runner, *_ = make()
+    runner.run(0.5)
+    tel = runner.telemetry()
+    assert tel["state"] == "FOLLOWING" and tel["heartbeat"] == 500
+    assert set(tel["pairs"]) == {"pair0", "pair1"}
+    assert tel["loop"]["cycles"] == 500
+    assert set(tel["loop"]["phases_us"]) >= {"read", "control", "write", "publish", "total"}
+    assert tel["qp"]["status"] == "solved"

@@ -256,3 +256,49 @@ def test_config_validation():
     with pytest.raises(ValueError):
         QPConfig(weights=[1.0]).validate(2)
     assert np.allclose(QPConfig(beta=0.99).robot_weights(2), [0.99, 0.01])
+
+
+def test_three_robots_with_a_weight_each():
+    """Problem (6) for N = 3: one weight per robot; the heaviest-weighted robot tracks best when
+    all three must separate along shared constraints."""
+    bases = [aim_base([x, 0.0, 0.1], [x, 0.0, 0.0]) for x in (-0.02, 0.0, 0.02)]
+    kins = [RobotKinematics(f"psm{i}", "psm", b) for i, b in enumerate(bases)]
+    cons = [C.PointPoint("01", C.RobotPoint(0), C.RobotPoint(1), d_safe=0.02, eta_d=5.0),
+            C.PointPoint("12", C.RobotPoint(1), C.RobotPoint(2), d_safe=0.02, eta_d=5.0)]
+    cfg = QPConfig(weights=[0.1, 0.8, 0.1], eta=20.0, lambdas=[[0.01] * 6] * 3)
+    qp = TeleopQP(kins, cons, cfg)
+    qs = [np.array([0.0, 0.0, 0.12, 0.0, 0.0, 0.0])] * 3
+    for k, q in zip(kins, qs):
+        k.update(q)
+    t0 = [k.t.copy() for k in kins]
+    r0 = [k.r.copy() for k in kins]
+    # robot 1 wants to move 8 mm towards robot 0, which wants to stay: they share the conflict
+    td = [t0[0], t0[1] + [-0.008, 0, 0], t0[2]]
+    for _ in range(1500):
+        res = qp.step(qs, td, r0)
+        assert res.ok
+        qs = integrate(qp, qs, res.qdot)
+    e = qp.step(qs, td, r0).translation_error
+    assert qp.dist.min() >= 0.02 - 1e-5
+    assert e[1] < e[0]                      # weight 0.8 vs 0.1: robot 1 gets most of its way
+    assert abs(e[0] + e[1] - 0.008) < 5e-4  # and the 8 mm conflict is shared between the two
+
+
+def test_diagnostics_name_every_constraint_and_robot():
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    res = qp.step(sc.q0, [x + [0.0, 0.0, 0.03] for x in t], r)
+    d = qp.diagnostics(res)
+    names = [c["name"] for c in d["constraints"]]
+    assert names[:7] == ["left/cuboid/-x", "left/cuboid/+x", "left/cuboid/-y", "left/cuboid/+y",
+                         "left/cuboid/-z", "left/cuboid/+z", "left/entry_sphere"]
+    assert len(names) == 14
+    for c in d["constraints"]:
+        assert set(c) == {"name", "kind", "distance", "d_safe", "active"}
+        assert np.isfinite(c["distance"])
+    assert [rb["name"] for rb in d["robots"]] == ["left", "right"]
+    assert d["status"] == "solved" and d["iterations"] > 0 and d["solve_time_us"] > 0
+    # the entry spheres bind (the shaft is asked to tilt out of them), the distant walls do not
+    act = {c["name"]: c["active"] for c in d["constraints"]}
+    assert not act["left/cuboid/-x"]

@@ -113,3 +113,11 @@ def test_cli_run_writes_summary_plots_and_events(tmp_path, capsys):
 def test_cli_rejects_bad_arguments_clearly(argv, message, capsys):
     assert cli.main(argv) == 3
     assert message in capsys.readouterr().err
+
+
+def test_cli_realtime_run_on_the_real_clock(tmp_path):
+    rc = cli.main(["run", "--realtime", "--duration", "0.5", "--quiet", "--out", str(tmp_path)])
+    assert rc == 0
+    s = json.loads((next(tmp_path.iterdir()) / "summary.json").read_text())
+    assert s["realtime"] is True and s["cycles"] + s["loop"]["skipped_slots"] >= 450
+    assert s["loop"]["lateness_us"]["median"] is not None
