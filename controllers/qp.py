@@ -86,6 +86,7 @@ class QPConfig:
     margin: float = 2e-5
     tolerance: float = 1e-6                 # certified max violation of W qdot <= w
     fallback: bool = True                   # DAQP on the same problem when OSQP does not converge
+    fallback_cycles: int = 20               # after a fallback, DAQP directly for this many cycles
     dt: float = 0.001                       # s, control period (for the drift compensation)
     drift_compensation: bool = True         # tighten each VFI row by last step's linearisation drift
 
@@ -244,6 +245,7 @@ class TeleopQP:
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info")) else None
         self.zero = np.zeros(self.n)
         self.last_x = np.zeros(self.n)
+        self._daqp_streak = 0
 
     @property
     def rows_total(self) -> int:
@@ -326,7 +328,14 @@ class TeleopQP:
         if not math.isfinite(float(f.sum() + Ax.sum() + u.sum())):
             bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
             return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
-        x, status, iters, solve_us = self._solve()
+        in_streak = self._daqp_streak > 0 and cfg.fallback
+        if in_streak:
+            # OSQP stalled moments ago: this contact-rich stretch goes to DAQP directly for a few
+            # cycles (no 150 wasted ADMM iterations per cycle), then OSQP is tried again.
+            self._daqp_streak -= 1
+            x, status, iters, solve_us = self.zero, _S.OSQP_MAX_ITER_REACHED, 0, 0.0
+        else:
+            x, status, iters, solve_us = self._solve()
         accepted = status == _S.OSQP_SOLVED
         solver = "osqp"
         if not accepted and cfg.fallback and status not in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE):
@@ -336,6 +345,8 @@ class TeleopQP:
             solve_us += us_f
             if ok_f:
                 x, accepted, solver, status = xf, True, "daqp", _S.OSQP_SOLVED
+                if not in_streak:  # OSQP itself stalled this cycle: skip it for a while
+                    self._daqp_streak = cfg.fallback_cycles
             # OSQP's own iterates stay as they are: close to the solution, they warm start the
             # next cycle better than anything reset (zeroed duals make the next solve cold).
         if status == _S.OSQP_SOLVED_INACCURATE:
@@ -373,7 +384,7 @@ class TeleopQP:
         bl = np.concatenate([self.l[m:], np.full(m, -1e30)])
         t = time.perf_counter()
         try:
-            x, _, exitflag, _ = daqp.solve(P, f.copy(), np.ascontiguousarray(W), bu, bl)
+            x, _, exitflag, _ = daqp.solve(P, f.copy(), np.ascontiguousarray(W), bu, bl, iter_limit=500)
         except Exception:  # a solver error is a failed step, never an exception in the loop
             return self.zero.copy(), False, (time.perf_counter() - t) * 1e6
         us = (time.perf_counter() - t) * 1e6

@@ -302,3 +302,22 @@ def test_diagnostics_name_every_constraint_and_robot():
     # the entry spheres bind (the shaft is asked to tilt out of them), the distant walls do not
     act = {c["name"]: c["active"] for c in d["constraints"]}
     assert not act["left/cuboid/-x"]
+
+
+def test_osqp_is_retried_after_a_fallback_streak():
+    sc = infant_scene()
+    sc.config.fallback_cycles = 5
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    real = qp._solve
+    calls = {"n": 0}
+
+    def stalls_once():
+        calls["n"] += 1
+        x, st, it, us = real()
+        return (x, 7, 150, us) if calls["n"] == 1 else (x, st, it, us)  # 7 = max iterations
+
+    qp._solve = stalls_once
+    solvers = [qp.step(sc.q0, t, r).solver for _ in range(10)]
+    assert solvers == ["daqp"] * 6 + ["osqp"] * 4  # the stalled cycle, 5 streak cycles, OSQP again
+    assert calls["n"] == 5
