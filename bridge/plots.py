@@ -17,6 +17,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _t(res):
     return res.metrics["t"] - res.bridge.recorder.t[0]
 
@@ -62,10 +69,7 @@ def _dvrk_fig3(res, path):
     axf.grid(alpha=0.3)
     axf.legend()
     axf.set_title("force feedback (Eq. 7)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _dvrk_shafts(res, path):
@@ -80,10 +84,7 @@ def _dvrk_shafts(res, path):
     ax.set_ylabel("mm")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _infant_fig6(res, path):
@@ -101,10 +102,7 @@ def _infant_fig6(res, path):
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     ax.set_title("entry spheres (paper Fig. 6), from the encoders")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _infant_fig7(res, path):
@@ -120,7 +118,4 @@ def _infant_fig7(res, path):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=3)
     axes[0].set_ylabel("distance (mm), < 0 = outside")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -88,20 +88,23 @@ class RobotKinematics:
         """Recompute pose, Jacobians and shaft at q (must be finite; the caller checks)."""
         m, d = self.model, self.data
         self.q[:] = q
-        pin.computeJointJacobians(m, d, self.q)
-        pin.updateFramePlacements(m, d)
-        M = d.oMf[self.tip_id]
+        if self.shaft_id == self.tip_id:
+            # one frame: pinocchio's single-frame path (forward kinematics + that frame's Jacobian)
+            self.J6 = pin.computeFrameJacobian(m, d, self.q, self.tip_id, _LWA)
+            M = pin.updateFramePlacement(m, d, self.tip_id)
+            self.J6_shaft = self.J6
+            Ms = M
+        else:
+            pin.computeJointJacobians(m, d, self.q)
+            M = pin.updateFramePlacement(m, d, self.tip_id)
+            Ms = pin.updateFramePlacement(m, d, self.shaft_id)
+            self.J6 = pin.getFrameJacobian(m, d, self.tip_id, _LWA)
+            self.J6_shaft = pin.getFrameJacobian(m, d, self.shaft_id, _LWA)
+        # the placements returned above are fresh copies: no aliasing with the next update
         self.t = M.translation.copy()
         self.R = M.rotation.copy()
         x, y, z, w = pin.Quaternion(self.R).coeffs()
         self.r = np.array([w, x, y, z])
-        self.J6 = pin.getFrameJacobian(m, d, self.tip_id, _LWA)
-        if self.shaft_id == self.tip_id:
-            self.J6_shaft = self.J6
-            Ms = M
-        else:
-            self.J6_shaft = pin.getFrameJacobian(m, d, self.shaft_id, _LWA)
-            Ms = d.oMf[self.shaft_id]
         self.shaft_p = Ms.translation.copy()
         self.shaft_u = Ms.rotation[:, 2].copy()
 

@@ -172,8 +172,10 @@ class TeleopQP:
         self._scale = self._scale_all
         self._one_minus_eta_dt = 1.0 - config.dt * np.array([c.eta_d for c in self.constraints
                                                                for _ in range(c.rows)])
-        self._drift_a = None
-        self._drift_b = None
+        self._drift_a = np.zeros((self.m, self.n))   # sigma * W of the previous step
+        self._drift_b = np.zeros(self.m)             # predicted slack terms of the previous step
+        self._drift_b_next = np.zeros(self.m)
+        self._have_prev = False
         # Segment-segment distances are only piecewise smooth (closest points jump between the
         # ends of an overlap near parallelism), so a one-step prediction can miss by a first-order
         # amount there: those rows keep the plain VFI. Planes, points and lines are smooth.
@@ -320,9 +322,13 @@ class TeleopQP:
         u, l = self.u, self.l
         np.subtract(w, cfg.margin, out=u[:m])
         # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
-        mid = 0.5 * (lb + ub)
-        np.maximum(ub - cfg.margin, mid, out=u[m:])
-        np.minimum(lb + cfg.margin, mid, out=l[m:])
+        ub_t, lb_t = u[m:], l[m:]
+        np.subtract(ub, cfg.margin, out=ub_t)
+        np.add(lb, cfg.margin, out=lb_t)
+        if (lb_t > ub_t).any():
+            mid = 0.5 * (lb + ub)
+            np.maximum(ub_t, mid, out=ub_t)
+            np.minimum(lb_t, mid, out=lb_t)
         # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
         # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
         if not math.isfinite(float(f.sum() + Ax.sum() + u.sum())):
@@ -407,8 +413,11 @@ class TeleopQP:
         g, sigma, dt = self._slack, self._scale, self.config.dt
         w = self.w
         # first-order prediction of the next slack: g + sigma (dt w - W dq) - dt eta g
-        b_next = g * self._one_minus_eta_dt + sigma * dt * w
-        if self._drift_a is not None:
+        b_next = self._drift_b_next
+        np.multiply(sigma, w, out=b_next)
+        b_next *= dt
+        b_next += g * self._one_minus_eta_dt
+        if self._have_prev:
             dq = self._qall - self._q_prev
             dq2 = float(dq @ dq)
             if dq2 <= self._dq_jump2:
@@ -422,9 +431,10 @@ class TeleopQP:
                 short /= sigma
                 short *= 1.0 / dt
                 w -= short
-        self._drift_a = sigma[:, None] * self.W
-        self._drift_b = b_next
+        np.multiply(sigma[:, None], self.W, out=self._drift_a)
+        self._drift_b, self._drift_b_next = b_next, self._drift_b
         np.copyto(self._q_prev, self._qall)
+        self._have_prev = True
 
     def _solve(self):
         """Update the numeric data in place and solve; returns (x copy, status, iterations, us)."""
