@@ -60,6 +60,11 @@ def _run(args) -> int:
         cfg.duration_s = args.duration
     if args.realtime:
         cfg.realtime = True
+    try:
+        C.check_combination(cfg, f"{cfg.source} with the command-line options")
+    except C.ConfigError as exc:
+        print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
+        return 3
     if cfg.realtime and cfg.loop.realtime == RealtimeSettings():
         # No [loop.realtime] section: use the settings that hold 1 kHz on these machines; each
         # is applied only when permitted (a log line says which were not).

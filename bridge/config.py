@@ -126,18 +126,26 @@ def parse(data: dict, source: str = "<config>") -> RunConfig:
     rt = _check_table(source, "loop.realtime", rt_tab, _RT)
     cfg.loop = LoopConfig(period_s=lp.get("period_s", 0.001), overrun_fault_count=lp.get("overrun_fault_count", 10),
                           realtime=RealtimeSettings(**rt))
-    ctrl = _check_table(source, "controller", data.get("controller", {}), _CONTROLLER)
-    if cfg.scenario == "dvrk-priority":
-        for key in ("entry_radius", "transfers"):
-            if key in ctrl:
-                raise ConfigError(source, f"controller.{key}", "no such key for scenario dvrk-priority", key)
-    cfg.controller = ctrl
+    cfg.controller = _check_table(source, "controller", data.get("controller", {}), _CONTROLLER)
+    check_combination(cfg)
     tele = _check_table(source, "teleop", data.get("teleop", {}), _TELEOP)
     if "alignment_tolerance_deg" in tele:
         tele["alignment_tolerance"] = math.radians(tele.pop("alignment_tolerance_deg"))
     cfg.teleop = tele
     cfg.sim = SimOptions(**_check_table(source, "sim", data.get("sim", {}), _SIM))
     return cfg
+
+
+_INFANT_ONLY = ("entry_radius", "transfers")
+
+
+def check_combination(cfg: RunConfig, source: str | None = None) -> None:
+    """Checks that need the whole configuration (run again after command-line overrides)."""
+    if cfg.scenario == "dvrk-priority":
+        for key in _INFANT_ONLY:
+            if key in cfg.controller:
+                raise ConfigError(source or cfg.source, f"controller.{key}",
+                                  "no such key for scenario dvrk-priority", key)
 
 
 def load(path: str | pathlib.Path) -> RunConfig:

@@ -16,12 +16,19 @@ from controllers.constraints import RESTRICTED
 STATE_NAMES = ["DISABLED", "ENABLING", "ALIGNING", "FOLLOWING", "CLUTCHED", "FAULT"]
 
 
+MAX_ROWS = 600_000  # about 270 MB for two 7-DOF arms; longer runs are decimated to fit
+
+
 class Recorder:
-    """Fixed-capacity arrays, one row per cycle. When full, recording stops (and says so)."""
+    """Fixed-capacity arrays, one row per recorded cycle, allocated once. A run longer than
+    MAX_ROWS cycles records every ``every``-th cycle; when full, recording stops."""
 
     def __init__(self, bridge, capacity: int):
-        self.capacity = int(capacity)
+        capacity = max(1, int(capacity))
+        self.every = -(-capacity // MAX_ROWS)  # ceil
+        self.capacity = -(-capacity // self.every)
         self.n = 0
+        self._k = 0
         self.full = False
         nq = sum(k.n for k in bridge.kins)
         R, P = len(bridge.kins), len(bridge.pairs)
@@ -40,6 +47,9 @@ class Recorder:
         self.cols = bridge.qp.cols
 
     def record(self, b) -> None:
+        self._k += 1
+        if self.every > 1 and (self._k - 1) % self.every:
+            return
         i = self.n
         if i >= self.capacity:
             self.full = True

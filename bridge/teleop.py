@@ -41,6 +41,12 @@ def _finite(*arrays: np.ndarray) -> bool:
     return all(math.isfinite(float(a.sum())) for a in arrays)
 
 
+def _quat_ok(q: np.ndarray) -> bool:
+    """A usable orientation: finite and of plausible norm (a zero or garbage quaternion is not)."""
+    n2 = float(q @ q) if q.shape == (4,) else math.nan
+    return math.isfinite(n2) and 0.25 < n2 < 4.0
+
+
 def _rotate_into_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R(q)^T v for a unit quaternion q = (w, x, y, z): a base-frame vector in the body frame."""
     w, x, y, z = (q / math.sqrt(float(q @ q))).tolist()
@@ -213,6 +219,7 @@ class Bridge:
         self.overrun_storm = False
         self._enable_requested = False
         self._disable_requested = False
+        self._just_enabled = False
         self._enable_t0 = 0.0
         self.qp_failures = 0
         self.qp_failures_total = 0
@@ -311,16 +318,30 @@ class Bridge:
     def step(self, cycle: int, now: float) -> bool:
         self.cycle, self.now = cycle, now
         self.heartbeat += 1
-        self._read(now)
-        self.lap(0)
-        self._check(now)
-        self._transitions(now)
-        self._solve()
+        try:
+            self._read(now)
+            self.lap(0)
+            self._check(now)
+            if not self._just_enabled:
+                self._transitions(now)
+            self._just_enabled = False
+            self._solve()
+        except Exception as exc:  # a bug or a driver surprise: safe state, never out of the loop
+            self.fault("bridge", "exception", f"{type(exc).__name__} in the control cycle: {exc}")
         self.lap(1)
-        self._write(now)
+        try:
+            self._write(now)
+        except Exception as exc:
+            self.fault("bridge", "exception", f"{type(exc).__name__} while writing commands: {exc}")
         self.lap(2)
         if self.recorder is not None:
-            self.recorder.record(self)
+            try:
+                self.recorder.record(self)
+            except Exception as exc:  # recording is off the critical path: say so, keep going
+                if not getattr(self, "_recorder_failed", False):
+                    self._recorder_failed = True
+                    self.emit("warning", "recorder", "recorder_error", f"recording stopped: {exc}")
+                self.recorder = None
         self.lap(3)
         return True
 
@@ -350,25 +371,23 @@ class Bridge:
             for pr in self.pairs:
                 pr.state = TeleopState.DISABLED
                 pr.impedance.zero()
-            for dev in [*self.slaves, *(pr.master for pr in self.pairs)]:
-                dev.request_state("disable")
+            self._request_all("disable")
             self.emit("info", "bridge", "disabled", "teleoperation disabled by request")
         if self._enable_requested:
             self._enable_requested = False
             self.fault_reason = None
             self.overrun_storm = False
             self.qp_failures = 0
-            for dev in [*self.slaves, *(pr.master for pr in self.pairs)]:
-                dev.request_state("enable")
+            self._request_all("enable")
             for pr in self.pairs:
                 pr.state = TeleopState.ENABLING
                 pr.impedance.zero()
             self._enable_t0 = now
             self.emit("info", "bridge", "enabling", "enabling slaves and masters")
+        for pr in self.pairs:  # every state: nothing may act on an old freshness verdict
+            pr.fresh = self._master_fresh(pr, now)
         st = self.state
         if st in (TeleopState.DISABLED, TeleopState.FAULT):
-            for pr in self.pairs:  # keep the master view fresh for telemetry, nothing else
-                pr.fresh = self._master_fresh(pr, now)
             return
         if st is TeleopState.ENABLING:
             self._check_enabling(now)
@@ -397,11 +416,10 @@ class Bridge:
                                   f"(limit {self.track_limit[i][j]:.4f})")
         for pr in self.pairs:
             snap = pr.snap
-            if snap is not None and snap.stamp > 0.0 and not _finite(snap.position, snap.orientation):
-                return self.fault(pr.master.name, "master_non_finite", "non-finite master pose")
+            if snap is not None and snap.stamp > 0.0 and not (_finite(snap.position) and _quat_ok(snap.orientation)):
+                return self.fault(pr.master.name, "master_non_finite", "non-finite master pose or invalid quaternion")
             if snap is not None and snap.state is OperatingState.FAULT:
                 return self.fault(pr.master.name, "master_fault", f"master reports FAULT ({pr.master.status.message})")
-            pr.fresh = self._master_fresh(pr, now)
             if pr.fresh:
                 pr.filter.update(snap.position)
                 if pr.stale_reported:
@@ -409,22 +427,36 @@ class Bridge:
                     self.emit("info", pr.master.name, "master_fresh", "master data fresh again")
             elif not pr.stale_reported:
                 pr.stale_reported = True
-                age = (now - snap.stamp) * 1e3 if snap is not None and snap.stamp > 0 else math.inf
-                self.emit("warning", pr.master.name, "master_stale",
-                          f"master data {age:.1f} ms old: {pr.name} holds, force zero, re-align to follow")
+                if snap is not None and snap.stamp > 0 and snap.state is not OperatingState.ENABLED:
+                    self.emit("warning", pr.master.name, "master_not_enabled",
+                              f"master is {snap.state.value}: {pr.name} holds, force zero, re-align to follow")
+                else:
+                    age = (now - snap.stamp) * 1e3 if snap is not None and snap.stamp > 0 else math.inf
+                    self.emit("warning", pr.master.name, "master_stale",
+                              f"master data {age:.1f} ms old: {pr.name} holds, force zero, re-align to follow")
+
+    def _request_all(self, command: str) -> None:
+        for dev in [*self.slaves, *(pr.master for pr in self.pairs)]:
+            try:
+                dev.request_state(command)
+            except Exception as exc:
+                self.emit("warning", dev.name, "state_command", f"{command} request failed: {exc}")
 
     def _master_fresh(self, pr: _Pair, now: float) -> bool:
         snap = pr.snap
         if snap is None or snap.stamp <= 0.0:
             return False
         limit = self.params.master_timeout_cycles * self.dt - 0.5 * self.dt
-        return (now - snap.stamp) <= limit and _finite(snap.position, snap.orientation)
+        return ((now - snap.stamp) <= limit and snap.state is OperatingState.ENABLED
+                and _finite(snap.position) and _quat_ok(snap.orientation))
 
     def _check_enabling(self, now: float) -> None:
         ready = True
+        slave_timeout = self.params.slave_timeout_cycles * self.dt - 0.5 * self.dt
         for i, (dev, snap) in enumerate(zip(self.slaves, self.slave_snaps)):
-            good = (snap is not None and snap.stamp > 0.0 and snap.state is OperatingState.ENABLED
-                    and bool(np.isfinite(snap.position).all()) and snap.position.shape == self.q_cmd[i].shape)
+            good = (snap is not None and snap.stamp > 0.0 and now - snap.stamp <= slave_timeout
+                    and snap.state is OperatingState.ENABLED and snap.position.shape == self.q_cmd[i].shape
+                    and snap.velocity.shape == self.q_cmd[i].shape and _finite(snap.position, snap.velocity))
             if good:
                 # hold exactly where the slave is while the others come up (keeps its watchdog fed)
                 self.q_cmd[i] = np.array(snap.position, dtype=float)
@@ -432,8 +464,7 @@ class Bridge:
             if not good or not snap.is_homed:
                 ready = False
         for pr in self.pairs:
-            snap = pr.snap
-            if snap is None or snap.stamp <= 0.0 or snap.state is not OperatingState.ENABLED:
+            if not pr.fresh:  # enabled, recent, finite pose and a valid quaternion
                 ready = False
         if not ready:
             if now - self._enable_t0 > self.params.enable_timeout_s:
@@ -452,6 +483,8 @@ class Bridge:
         for pr in self.pairs:
             self._hold(pr)
             pr.state = TeleopState.ALIGNING
+        # the running watchdogs check everything again next cycle before anything may follow
+        self._just_enabled = True
         self.emit("info", "bridge", "enabled", "slaves enabled and homed; aligning")
 
     # ------------------------------------------------------------------ transitions and mapping
@@ -535,10 +568,13 @@ class Bridge:
                                   f"(last: {res.status})")
             for qd in self.qdot:
                 qd[:] = 0.0
+            for pr in self.pairs:  # the slaves hold this cycle: no force from last cycle's error
+                pr.impedance.zero()
+                pr.force = np.zeros(3)
             return
         self.qp_failures = 0
         for i, s in enumerate(self.qp.cols):
-            self.qdot[i] = res.qdot[s]
+            self.qdot[i] = res.qdot[s].copy()
             self.q_cmd[i] = self.q_cmd[i] + self.dt * self.qdot[i]
         # Eq. (7): force from the slave's tracking error (kinematics at the setpoint the QP used).
         for pr in self.pairs:

@@ -211,8 +211,8 @@ class PointPlane(Constraint):
             np.negative(d, out=w)
             if self._moving:
                 w -= self._zeta
-        if self.d_safe_rate:
-            w += self.d_safe_rate if self.zone == RESTRICTED else -self.d_safe_rate
+        if self.d_safe_rate:  # zeta_safe = zeta - d_safe_dot (a growing d_safe tightens a restricted zone)
+            w += -self.d_safe_rate if self.zone == RESTRICTED else self.d_safe_rate
 
 
 # --------------------------------------------------------------------------- squared distances

@@ -41,7 +41,7 @@ OSQP_INFTY = 1e30
 # Bound on |d2 g / dq2| for every row here (g in m or m^2, q in rad or m): about 10x the largest
 # curvature of a tip or shaft distance of these arms. Caps the drift compensation (see below).
 DRIFT_CURVATURE_BOUND = 10.0
-_STATUS_NAMES = {_S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
+_STATUS_NAMES = {-1: "fallback_failed", _S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
                  _S.OSQP_DUAL_INFEASIBLE: "unbounded", _S.OSQP_DUAL_INFEASIBLE_INACCURATE: "unbounded",
                  _S.OSQP_MAX_ITER_REACHED: "max_iterations", _S.OSQP_TIME_LIMIT_REACHED: "time_limit",
                  }
@@ -344,7 +344,10 @@ class TeleopQP:
             x, status, iters, solve_us = self._solve()
         accepted = status == _S.OSQP_SOLVED
         solver = "osqp"
-        if not accepted and cfg.fallback and status not in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE):
+        # The fallback is not used when OSQP proved infeasibility, nor when the configured time
+        # budget ran out (time_limit bounds the whole solve: the cycle holds instead).
+        if not accepted and cfg.fallback and status not in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE,
+                                                            _S.OSQP_TIME_LIMIT_REACHED):
             # ADMM can stall on degenerate active sets (many walls binding with tiny multipliers).
             # Solve the same tightened problem with an exact dual active-set method instead.
             xf, ok_f, us_f = self._solve_daqp()
@@ -353,6 +356,9 @@ class TeleopQP:
                 x, accepted, solver, status = xf, True, "daqp", _S.OSQP_SOLVED
                 if not in_streak:  # OSQP itself stalled this cycle: skip it for a while
                     self._daqp_streak = cfg.fallback_cycles
+            elif in_streak:
+                status = -1  # reported as "fallback_failed" (OSQP was not run this cycle)
+                self._daqp_streak = 0
             # OSQP's own iterates stay as they are: close to the solution, they warm start the
             # next cycle better than anything reset (zeroed duals make the next solve cold).
         if status == _S.OSQP_SOLVED_INACCURATE:

@@ -224,3 +224,111 @@ def test_telemetry_exposes_state_and_loop_timing():
     assert tel["loop"]["cycles"] == 500
     assert set(tel["loop"]["phases_us"]) >= {"read", "control", "write", "publish", "total"}
     assert tel["qp"]["status"] == "solved"
+
+
+def test_slaves_stop_when_the_bridge_dies():
+    """The bridge's heartbeat rides on every command: when the loop stops (a crash, a hang),
+    the slaves' watchdog (dVRK FPGA-style, 30 ms) holds them and reports FAULT."""
+    b, runner, slaves, masters = make()
+    clock = runner.clock
+    b.startup()
+    b.enable()
+    for k in range(500):
+        clock.sleep_until(clock.now() + DT)
+        b.step(k, clock.now())
+    assert b.state is TeleopState.FOLLOWING
+    held = [s.read(clock.now()).position.copy() for s in slaves]
+    clock.sleep_until(clock.now() + 0.05)  # the bridge is gone: no more commands for 50 ms
+    for s, q in zip(slaves, held):
+        snap = s.read(clock.now())
+        assert snap.state.name == "FAULT"
+        assert np.allclose(snap.position, q)
+        assert "watchdog" in s.status.message.lower() or "heartbeat" in s.status.message.lower()
+
+
+# --------------------------------------------------------------------------- review regressions
+def test_zero_norm_master_quaternion_is_a_fault_not_a_crash():
+    def traj(t, r):
+        return (np.zeros(3), np.zeros(4) if 1.0 <= t < 1.005 else r)
+
+    r0 = dvrk_scene().home_targets()[1]
+    b, runner, slaves, masters = make(trajectory=[lambda t, r=r: traj(t, r) for r in r0])
+    runner.run(1.5)  # would raise out of the loop if a bad quaternion reached the mapping
+    faults = [e for e in b.events if e.level == "fault"]
+    assert len(faults) == 1 and faults[0].code == "master_non_finite"
+    assert b.state is TeleopState.FAULT
+
+
+def test_exceptions_in_a_driver_become_a_fault():
+    b, runner, slaves, masters = make()
+    calls = {"n": 0}
+    real = masters[0].read
+
+    def broken(now):
+        calls["n"] += 1
+        if calls["n"] == 700:
+            raise RuntimeError("driver bug")
+        snap = real(now)
+        if calls["n"] == 800:
+            snap.position = np.zeros(5)  # wrong shape
+        return snap
+
+    masters[0].read = broken
+    runner.run(1.0)
+    assert any(e.source == masters[0].name for e in b.events if e.level == "warning")
+    # the loop survived both and every command it sent stayed finite
+    assert all(np.all(np.isfinite(c.position)) for s in slaves for _, c in s.commands)
+
+
+def test_reenable_does_not_follow_a_stale_master():
+    b, runner, slaves, masters = make()
+    t0 = runner.clock.now()
+    masters[1].inject("fault", at=t0 + 0.5, duration=0.1)       # FAULT the bridge
+    slaves[1].inject("stop", at=t0 + 0.9, duration=0.5)        # slave 1 silent over the re-enable
+    masters[0].inject("stop", at=t0 + 1.05, duration=0.6)      # master 0 silent from just after it
+    runner.run(2.5, actions=[(1.0, lambda br: br.enable())])
+    rec = b.recorder
+    k_stop = cycle_of(b, 1.05) + 3
+    k_back = cycle_of(b, 1.65)
+    # pair 0 must not follow while its master is silent, whatever the enabling did meanwhile
+    assert not (rec.state[k_stop:k_back, 0] == TeleopState.FOLLOWING).any()
+    assert np.all(rec.force[k_stop:k_back, 0] == 0.0)
+
+
+def test_enabling_never_commands_a_stale_slave():
+    b, runner, slaves, masters = make()
+    t0 = runner.clock.now()
+    slaves[0].inject("stop", at=t0 + 0.0005)  # silent from the first cycles on, forever
+    runner.run(0.5)
+    assert b.state in (TeleopState.ENABLING, TeleopState.FAULT)
+    assert not b.cmd_valid[0] or all(np.all(np.isfinite(c.position)) for _, c in slaves[0].commands)
+    assert not (b.recorder.state[: b.recorder.n] >= TeleopState.ALIGNING).any()
+
+
+def test_master_that_stops_being_enabled_holds_its_pair():
+    b, runner, slaves, masters = make()
+    runner.run(2.0, actions=[(1.0, lambda br: masters[0].request_state("disable"))])
+    rec = b.recorder
+    k = cycle_of(b, 1.0) + 3
+    assert (rec.state[k:rec.n, 0] == TeleopState.ALIGNING).all()
+    assert (rec.state[k:rec.n, 1] == TeleopState.FOLLOWING).all()
+    assert np.all(rec.force[k:rec.n, 0] == 0.0)
+    assert any(e.code == "master_not_enabled" for e in b.events)
+
+
+def test_failed_qp_step_sends_zero_force():
+    b, runner, slaves, masters = make()
+    real_step = b.qp.step
+    calls = {"n": 0}
+
+    def fail_three(qs, td, rd):
+        calls["n"] += 1
+        res = real_step(qs, td, rd)
+        return QPResult(False, "time_limit", np.zeros(b.qp.n)) if 900 <= calls["n"] < 903 else res
+
+    b.qp.step = fail_three
+    runner.run(1.2)
+    f = b.recorder.force[: b.recorder.n]
+    bad = np.nonzero(~b.recorder.qp_ok[: b.recorder.n] & (b.recorder.state[: b.recorder.n, 0] == 3))[0]
+    assert len(bad) == 3 and np.all(f[bad] == 0.0)
+    assert b.state is TeleopState.FOLLOWING

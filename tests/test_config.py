@@ -82,3 +82,9 @@ def test_check_config_command(tmp_path, capsys):
     assert cli.main(["check-config", str(write(tmp_path, "beta = 2"))]) == 3
     assert "configuration error" in capsys.readouterr().err
     assert cli.main(["run", "--config", str(write(tmp_path, "beta = 2"))]) == 3
+
+
+def test_command_line_override_is_validated_with_the_file(capsys):
+    infant = next(p for p in EXAMPLES if "infant" in p.name)
+    assert cli.main(["run", "--config", str(infant), "--scenario", "dvrk-priority"]) == 3
+    assert "controller.entry_radius" in capsys.readouterr().err

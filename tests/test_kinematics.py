@@ -184,3 +184,26 @@ def test_constraint_rows_predict_distance_rate(scene, seed):
                 pred = sigma * (W[r] @ qdot - w[r])
             assert np.isfinite(pred)
             assert abs(pred - fd_rate) <= 1e-6 + 1e-5 * abs(fd_rate), (c.names[r], pred, fd_rate)
+
+
+@pytest.mark.parametrize("zone", [C.RESTRICTED, C.SAFE])
+def test_growing_d_safe_tightens_restricted_and_loosens_safe_zones_alike(zone):
+    """zeta_safe = zeta - d_safe_dot for every constraint type: planes and squared distances agree."""
+    kins = _two_arms()
+    for k in kins:
+        k.update(random_q(k, 5))
+    cols = [slice(0, 7), slice(7, 14)]
+    n = 14
+    out = {}
+    for c in (C.PointPlane("p", C.RobotPoint(0), [[0, 0, 1.0]], [-5.0], zone=zone, d_safe=0.01),
+              C.PointPoint("pp", C.RobotPoint(0), C.WorldPoint([0, 0, -5.0]), zone=zone, d_safe=0.01)):
+        c.bind(cols)
+        vals = []
+        for rate in (0.0, 1.0):
+            c.d_safe_rate = rate
+            W, w, d = np.zeros((1, n)), np.zeros(1), np.zeros(1)
+            c.evaluate(kins, W, w, d)
+            vals.append(w[0])
+        out[c.kind] = vals[1] - vals[0]
+    sign = -1.0 if zone == C.RESTRICTED else 1.0
+    assert all(np.sign(v) == sign for v in out.values()), out
