@@ -278,8 +278,8 @@ class PointLine(Constraint):
         g6[3] = c * (u1 * w2 - u2 * w1)
         g6[4] = c * (u2 * w0 - u0 * w2)
         g6[5] = c * (u0 * w1 - u1 * w0)
-        vx = self.point.velocity
-        zeta = 2.0 * float(w0 * vx[0] + w1 * vx[1] + w2 * vx[2]) if self._point_moving else 0.0
+        v0_, v1_, v2_ = self.point.velocity.tolist()
+        zeta = 2.0 * (w0 * v0_ + w1 * v1_ + w2 * v2_)
         ds = self.d_safe
         scale = 2.0 * max(d, ds, 1e-4)
         sign = -1.0 / scale if self.zone == RESTRICTED else 1.0 / scale
@@ -295,9 +295,6 @@ class PointLine(Constraint):
             w[0] = (self.eta_d * (h_safe - D) - zeta_safe) / scale
             self._slack[0] = h_safe - D
 
-    @property
-    def _point_moving(self) -> bool:
-        return bool(self.point.velocity.any())
 
     def evaluate(self, kins, W, w, dist):
         if self._entry_sphere:

@@ -248,6 +248,8 @@ class TeleopQP:
         self.zero = np.zeros(self.n)
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
+        self._Pblocks: list = [None] * self.N
+        self._P_dense = np.zeros((self.n, self.n))
 
     @property
     def rows_total(self) -> int:
@@ -287,6 +289,7 @@ class TeleopQP:
             Pv = Px[self._pslices[i]]
             np.multiply(Pi.ravel()[self._pidx_block[i]], wi, out=Pv)
             Pv[self._pdiag[i]] += self._wlam2[i]
+            self._Pblocks[i] = Pi  # unweighted J6^T diag(row_w) J6, for the dense fallback
             # f_i = w_i eta J6^T [alpha e_t; (1 - alpha) g]
             np.multiply(e_t, wi * c_t, out=v6[:3])
             h = wi * c_r
@@ -388,15 +391,24 @@ class TeleopQP:
         return QPResult(ok, label, x if ok else self.zero.copy(), iters, solve_us,
                         (time.perf_counter() - t0) * 1e6, viol, scaled, te, re, solver)
 
+    def _dense_P(self) -> np.ndarray:
+        """Block-diagonal P from this step's blocks (w_i (J6^T diag(row_w) J6 + Lambda^2))."""
+        P = self._P_dense
+        for i, s in enumerate(self.cols):
+            blk = P[s, s]
+            np.multiply(self._Pblocks[i], self.weights[i], out=blk)
+            blk.flat[:: blk.shape[0] + 1] += self._wlam2[i]
+        return P
+
     def _solve_daqp(self) -> tuple[np.ndarray, bool, float]:
         """The current (tightened) problem, dense, on DAQP: (x, ok, solve time in us)."""
-        P, f, W, _, _, _ = self.dense_problem()
+        P, f, W = self._dense_P(), self.f, self.W
         m = self.m
         bu = np.concatenate([self.u[m:], self.u[:m]])
         bl = np.concatenate([self.l[m:], np.full(m, -1e30)])
         t = time.perf_counter()
         try:
-            x, _, exitflag, _ = daqp.solve(P, f.copy(), np.ascontiguousarray(W), bu, bl, iter_limit=500)
+            x, _, exitflag, _ = daqp.solve(P.copy(), f.copy(), W.copy(), bu, bl, iter_limit=500)
         except Exception:  # a solver error is a failed step, never an exception in the loop
             return self.zero.copy(), False, (time.perf_counter() - t) * 1e6
         us = (time.perf_counter() - t) * 1e6
