@@ -13,7 +13,6 @@ import numpy as np
 
 from controllers.constraints import RESTRICTED
 
-STATE_NAMES = ["DISABLED", "ENABLING", "ALIGNING", "FOLLOWING", "CLUTCHED", "FAULT"]
 
 
 MAX_ROWS = 600_000  # about 270 MB for two 7-DOF arms; longer runs are decimated to fit

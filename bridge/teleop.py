@@ -216,7 +216,6 @@ class Bridge:
         self.now = 0.0
         self.heartbeat = 0
         self.fault_reason: str | None = None
-        self.overrun_storm = False
         self._enable_requested = False
         self._disable_requested = False
         self._just_enabled = False
@@ -234,7 +233,6 @@ class Bridge:
         self.r_d = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in self.kins]
         self.track_limit = [np.array([p.tracking_error_limit_m if t == "P" else p.tracking_error_limit_rad
                                       for t in k.joint_types]) for k in self.kins]
-        self._unpaired_hold = [i for i in range(len(self.kins)) if i not in robots_paired]
         self.lap: Callable[[int], None] = lambda i: None
         self.recorder = None
 
@@ -279,7 +277,6 @@ class Bridge:
     def on_overrun_storm(self, count: int) -> None:
         """Scheduler callback: ``count`` overruns in a row. FAULT at once (if running): the next
         write already holds."""
-        self.overrun_storm = True
         if self.state not in (TeleopState.DISABLED, TeleopState.FAULT):
             self.fault("bridge", "overrun_storm", f"{count} cycle overruns in a row")
 
@@ -376,7 +373,6 @@ class Bridge:
         if self._enable_requested:
             self._enable_requested = False
             self.fault_reason = None
-            self.overrun_storm = False
             self.qp_failures = 0
             self._request_all("enable")
             for pr in self.pairs:

@@ -390,9 +390,3 @@ class JointLimits:
         self.robot = robot
         self.eta_d = float(eta_d)
         self.margin = float(margin)
-
-    def bounds(self, k) -> tuple[np.ndarray, np.ndarray]:
-        """(lower, upper) joint velocity bounds from the VFI rows at the robot's current q."""
-        lo = self.eta_d * (k.q_min + self.margin - k.q)
-        hi = self.eta_d * (k.q_max - self.margin - k.q)
-        return lo, hi

@@ -124,19 +124,22 @@ def test_fault_is_left_only_by_explicit_enable():
     assert b.state is TeleopState.FAULT  # the device recovered, the bridge did not by itself
 
 
-def test_qp_failures_hold_then_fault():
-    b, runner, slaves, masters = make()
+def _fail_qp_steps(b, first: int, count: int) -> None:
+    """Make QP steps first .. first+count-1 (1-based call count) fail with a time limit."""
     real_step = b.qp.step
     calls = {"n": 0}
 
     def failing(qs, td, rd):
         calls["n"] += 1
         res = real_step(qs, td, rd)
-        if 1000 <= calls["n"] < 1100:
-            return QPResult(False, "time_limit", np.zeros(b.qp.n))
-        return res
+        return QPResult(False, "time_limit", np.zeros(b.qp.n)) if first <= calls["n"] < first + count else res
 
     b.qp.step = failing
+
+
+def test_qp_failures_hold_then_fault():
+    b, runner, slaves, masters = make()
+    _fail_qp_steps(b, 1000, 100)
     runner.run(1.5)
     faults = [e for e in b.events if e.level == "fault"]
     assert len(faults) == 1 and faults[0].code == "qp_failures"
@@ -318,15 +321,7 @@ def test_master_that_stops_being_enabled_holds_its_pair():
 
 def test_failed_qp_step_sends_zero_force():
     b, runner, slaves, masters = make()
-    real_step = b.qp.step
-    calls = {"n": 0}
-
-    def fail_three(qs, td, rd):
-        calls["n"] += 1
-        res = real_step(qs, td, rd)
-        return QPResult(False, "time_limit", np.zeros(b.qp.n)) if 900 <= calls["n"] < 903 else res
-
-    b.qp.step = fail_three
+    _fail_qp_steps(b, 900, 3)
     runner.run(1.2)
     f = b.recorder.force[: b.recorder.n]
     bad = np.nonzero(~b.recorder.qp_ok[: b.recorder.n] & (b.recorder.state[: b.recorder.n, 0] == 3))[0]
