@@ -335,3 +335,24 @@ def test_master_faults():
 def test_button_script_rejects_unknown_field():
     with pytest.raises(ValueError, match="unknown button field"):
         ButtonScript([(0.0, "pedal", True)])
+
+
+def test_drivers_are_found_by_name_after_importing_the_packages():
+    import numpy as np
+
+    import drivers
+    import sim_backends  # noqa: F401
+    from sim_backends.operator import ScriptedOperator
+
+    s = drivers.create("slave", "mock", name="a", n_joints=3)
+    assert type(s).__name__ == "MockSlave" and s.n_joints == 3
+    sim = drivers.create("slave", "sim", name="b", joint_types="RRP", q0=np.zeros(3))
+    assert type(sim).__name__ == "SimSlave"
+    op = ScriptedOperator(np.zeros(3), [])
+    assert type(drivers.create("master", "sim", name="m", operator=op)).__name__ == "SimMaster"
+    try:
+        drivers.create("slave", "crtk_zenoh", name="x")
+    except ValueError as exc:
+        assert "unknown slave driver 'crtk_zenoh'" in str(exc) and "mock" in str(exc) and "sim" in str(exc)
+    else:
+        raise AssertionError("an unknown driver must be a clear error")
