@@ -51,7 +51,6 @@ class Runner:
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
             progress_every_s: float = 0.5, enable: bool = True, should_stop=None):
         b = self.bridge
-        b.lap = lambda i: self.scheduler.stats.lap(i)
         b.startup()
         if enable:
             b.enable()

@@ -148,10 +148,10 @@ class TeleopQP:
         self.joint_limits = [c for c in constraints if isinstance(c, JointLimits)]
         self.constraints = [c for c in constraints if not isinstance(c, JointLimits)]
         m_rows = np.cumsum([0] + [c.rows for c in self.constraints])
-        self._slack_all = np.zeros(int(m_rows[-1]))
-        self._scale_all = np.ones(int(m_rows[-1]))
+        self._slack = np.zeros(int(m_rows[-1]))
+        self._scale = np.ones(int(m_rows[-1]))
         for i, c in enumerate(self.constraints):
-            c.bind(self.cols, self._slack_all[m_rows[i]:m_rows[i + 1]], self._scale_all[m_rows[i]:m_rows[i + 1]])
+            c.bind(self.cols, self._slack[m_rows[i]:m_rows[i + 1]], self._scale[m_rows[i]:m_rows[i + 1]])
         lam = config.lambdas or [[0.0] * s for s in sizes]
         if len(lam) != self.N or any(len(l) != s for l, s in zip(lam, sizes)):
             raise ValueError("lambdas must give one value per joint of each robot")
@@ -168,8 +168,6 @@ class TeleopQP:
         self.kinds: list[str] = [c.kind for c in self.constraints for _ in range(c.rows)]
         self.d_safe = np.array([c.d_safe for c in self.constraints for _ in range(c.rows)])
         # Per-row slack and scale written by the constraints (for the drift compensation).
-        self._slack = self._slack_all
-        self._scale = self._scale_all
         self._one_minus_eta_dt = 1.0 - config.dt * np.array([c.eta_d for c in self.constraints
                                                                for _ in range(c.rows)])
         self._drift_a = np.zeros((self.m, self.n))   # sigma * W of the previous step
