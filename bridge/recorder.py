@@ -106,7 +106,7 @@ def constraint_summary(qp, dist: np.ndarray) -> dict:
             name = c.names[r]
             col = dist[:, row]
             col = col[np.isfinite(col)]
-            if col.size == 0:
+            if col.size == 0 or (c.reported_rows is not None and r not in c.reported_rows):
                 row += 1
                 continue
             if c.zone == RESTRICTED:

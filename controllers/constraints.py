@@ -29,6 +29,11 @@ from . import geometry
 
 RESTRICTED = "restricted"
 SAFE = "safe"
+# Row scales are 2 max(d, d_safe, ROW_SCALE_FLOOR) for squared distances: the floor keeps a row
+# finite when a distance and its d_safe are both zero (m).
+ROW_SCALE_FLOOR = 1e-4
+# Right-hand side of a row that cannot bind this cycle (0 qdot <= this), in m/s.
+INACTIVE_ROW_BOUND = 1e3
 
 
 # --------------------------------------------------------------------------- features
@@ -105,6 +110,12 @@ class Constraint:
         self.cols: list[slice] = []
 
     robots: tuple[int, ...] = ()
+    # Per row: whether the row's function is smooth over a control step, so that the QP's drift
+    # compensation applies to it (None: every row).
+    smooth_rows: tuple[bool, ...] | None = None
+    # Rows whose distance is reported on its own in summaries (None: every row); the others
+    # repeat the distance of a reported row.
+    reported_rows: tuple[int, ...] | None = None
 
     def bind(self, cols: Sequence[slice], slack: np.ndarray | None = None, scale: np.ndarray | None = None) -> None:
         """Called once by the QP with each robot's column slice, and views where ``evaluate``
@@ -113,6 +124,11 @@ class Constraint:
         self.cols = list(cols)
         self._slack = np.zeros(self.rows) if slack is None else slack
         self._scale = np.ones(self.rows) if scale is None else scale
+
+    @property
+    def slack(self) -> np.ndarray:
+        """Per row, the slack g of the last ``evaluate`` (>= 0 when the row's constraint holds)."""
+        return self._slack
 
     def evaluate(self, kins, W: np.ndarray, w: np.ndarray, dist: np.ndarray) -> None:
         """Fill ``W`` (rows x n_total, zeroed outside this constraint's robots), ``w`` and the
@@ -242,7 +258,7 @@ class PointPoint(Constraint):
             row[self.cols[self.b.robot]] -= g @ Jb[:3]
         else:
             zeta = -float(g @ self.b.velocity)
-        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, 1e-4), W, w)
+        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, ROW_SCALE_FLOOR), W, w)
 
 
 class PointLine(Constraint):
@@ -281,7 +297,7 @@ class PointLine(Constraint):
         v0_, v1_, v2_ = self.point.velocity.tolist()
         zeta = 2.0 * (w0 * v0_ + w1 * v1_ + w2 * v2_)
         ds = self.d_safe
-        scale = 2.0 * max(d, ds, 1e-4)
+        scale = 2.0 * max(d, ds, ROW_SCALE_FLOOR)
         sign = -1.0 / scale if self.zone == RESTRICTED else 1.0 / scale
         g6 *= sign
         W[0, self.cols[self.line.robot]] = g6 @ k.J6_shaft
@@ -322,7 +338,7 @@ class PointLine(Constraint):
             row[self.cols[self.line.robot]] += -g_x @ Jl[:3] + _cross(u, g_u) @ Jl[3:]
         else:
             zeta += float(-g_x @ self.line.velocity + g_u @ _cross(self.line.omega, u))
-        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, 1e-4), W, w)
+        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, ROW_SCALE_FLOOR), W, w)
 
 
 def entry_sphere(name: str, robot: int, center, radius: float, eta_d: float = 1.0) -> PointLine:
@@ -331,18 +347,36 @@ def entry_sphere(name: str, robot: int, center, radius: float, eta_d: float = 1.
 
 
 class LineLine(Constraint):
-    """Shaft vs shaft (or vs a world line): segment-segment squared distance, restricted zone.
+    """Shaft vs shaft (or vs a world segment), restricted zone: one row per smooth branch of the
+    segment-segment squared distance (``geometry.segment_branches``), all kept at d_safe.
 
-    Continuous for parallel and nearly parallel shafts (see ``geometry``). With both lines on
-    robots, the row spans both robots' joints (the paper's shaft-shaft constraint).
+    Rows: ``name`` (the interior closest pair; a row that cannot bind, ``0 <= INACTIVE_ROW_BOUND``,
+    when there is none), then ``name/a_lo``, ``name/a_hi``, ``name/b_lo``, ``name/b_hi`` (an end of
+    one segment against the other segment; for a robot shaft ``lo`` is the proximal end and ``hi``
+    the distal end). Why five rows: near parallel the segment distance is the minimum of the end
+    branches, and the closest pair alternates between them from one step to the next; one row that
+    linearises whichever branch is closest now lets the other branch lose ground every step (the
+    shafts passed through each other that way). Keeping every branch at d_safe is the same
+    feasible set (the distance is their minimum) with every branch's own linearisation. Every row
+    reports the segment distance itself as its distance. With both lines on robots, the rows span
+    both robots' joints (the paper's shaft-shaft constraint).
     """
 
     kind = "line_line"
+    rows = 5
+    BRANCHES = ("", "/a_lo", "/a_hi", "/b_lo", "/b_hi")
 
     def __init__(self, name, a, b, zone=RESTRICTED, d_safe=0.0, eta_d=1.0):
         super().__init__(name, zone, d_safe, eta_d)
         self.a, self.b = a, b
         self.robots = tuple(sorted({f.robot for f in (a, b) if isinstance(f, RobotShaft)}))
+        self.names = [name + br for br in self.BRANCHES]
+        # the interior branch appears and disappears (it is not one smooth function of q over a
+        # step): no drift compensation on it; the end branches are smooth (C1, bounded curvature)
+        self.smooth_rows = (False, True, True, True, True)
+        self.reported_rows = (0,)
+        self._ga = np.zeros((self.rows, 6))
+        self._gb = np.zeros((self.rows, 6))
 
     @staticmethod
     def _line(kins, f):
@@ -354,20 +388,62 @@ class LineLine(Constraint):
     def evaluate(self, kins, W, w, dist):
         p1, u1, lo1, hi1, J1 = self._line(kins, self.a)
         p2, u2, lo2, hi2, J2 = self._line(kins, self.b)
-        D, g, s, t = geometry.segment_segment(p1, u1, lo1, hi1, p2, u2, lo2, hi2)
-        d = geometry.sqrt_safe(D)
-        dist[0] = d
-        row = W[0]
-        zeta = 0.0
+        branches = geometry.segment_branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2)
+        d = geometry.sqrt_safe(min(br[2] for br in branches))
+        dist[:] = d
+        ds = self.d_safe
+        h_safe = ds * ds
+        rate_h = self.d_safe_rate_h(h_safe)
+        ga, gb = self._ga, self._gb
+        ux, uy, uz = u1.tolist()
+        vx, vy, vz = u2.tolist()
+        rx, ry, rz = (p1 - p2).tolist()
+        restricted = self.zone == RESTRICTED
+        zetas = [0.0] * self.rows
+        for r, (s, t, D) in enumerate(branches):
+            if D == math.inf:  # no interior pair: a row that cannot bind
+                ga[r] = 0.0
+                gb[r] = 0.0
+                w[r] = INACTIVE_ROW_BOUND
+                self._scale[r] = 1.0
+                self._slack[r] = INACTIVE_ROW_BOUND
+                continue
+            gx = 2.0 * (rx + s * ux - t * vx)
+            gy = 2.0 * (ry + s * uy - t * vy)
+            gz = 2.0 * (rz + s * uz - t * vz)
+            scale = 2.0 * max(math.sqrt(D), ds, ROW_SCALE_FLOOR)
+            sign = (-1.0 if restricted else 1.0) / scale
+            # dD = g.(dp1 + s du1) - g.(dp2 + t du2), du = omega x u: the angular part is s (u x g)
+            ga[r, 0], ga[r, 1], ga[r, 2] = sign * gx, sign * gy, sign * gz
+            ga[r, 3] = sign * s * (uy * gz - uz * gy)
+            ga[r, 4] = sign * s * (uz * gx - ux * gz)
+            ga[r, 5] = sign * s * (ux * gy - uy * gx)
+            gb[r, 0], gb[r, 1], gb[r, 2] = -sign * gx, -sign * gy, -sign * gz
+            gb[r, 3] = -sign * t * (vy * gz - vz * gy)
+            gb[r, 4] = -sign * t * (vz * gx - vx * gz)
+            gb[r, 5] = -sign * t * (vx * gy - vy * gx)
+            zeta = 0.0
+            if J1 is None:  # a world segment moving on its own: its motion enters through zeta
+                zeta += float(ga[r, :3] @ self.a.velocity + ga[r, 3:] @ self.a.omega)
+            if J2 is None:
+                zeta += float(gb[r, :3] @ self.b.velocity + gb[r, 3:] @ self.b.omega)
+            zetas[r] = zeta
+            self._scale[r] = scale
+            if restricted:
+                w[r] = (self.eta_d * (D - h_safe) - rate_h) / scale
+                self._slack[r] = D - h_safe
+            else:
+                w[r] = (self.eta_d * (h_safe - D) + rate_h) / scale
+                self._slack[r] = h_safe - D
+        # rows were written already divided by the scale and signed for the zone: W = sign*g @ J,
+        # and zeta (unscaled) moves to the right-hand side as -sign*scale*zeta/scale = -(signed zeta)
         if J1 is not None:
-            row[self.cols[self.a.robot]] += g @ J1[:3] + s * (_cross(u1, g) @ J1[3:])
-        else:
-            zeta += float(g @ self.a.velocity + s * (g @ _cross(self.a.omega, u1)))
+            W[:, self.cols[self.a.robot]] += ga @ J1
         if J2 is not None:
-            row[self.cols[self.b.robot]] -= g @ J2[:3] + t * (_cross(u2, g) @ J2[3:])
-        else:
-            zeta -= float(g @ self.b.velocity + t * (g @ _cross(self.b.omega, u2)))
-        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, 1e-4), W, w)
+            W[:, self.cols[self.b.robot]] += gb @ J2
+        for r, z in enumerate(zetas):
+            if z:
+                w[r] -= z
 
 
 def shaft_shaft(name: str, robot_a: int, robot_b: int, d_safe: float, eta_d: float = 1.0) -> LineLine:

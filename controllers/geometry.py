@@ -47,31 +47,81 @@ def _clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+# Below this |u1 x u2| (rad) two segments count as parallel and have no interior closest pair
+# (their distance is then attained at an end, see ``segment_branches``). The interior pair's
+# parameters are computed without cancellation (below), accurate to rounding at 1e-12 rad.
+INTERIOR_MIN_SIN = 1e-15
+
+
+def segment_branches(p1, u1, lo1: float, hi1: float, p2, u2, lo2: float, hi2: float
+                     ) -> list[tuple[float, float, float]]:
+    """The five smooth branches of the squared distance between segments p1 + s u1, s in
+    [lo1, hi1], and p2 + t u2, t in [lo2, hi2] (u1, u2 unit), as ``(s, t, D)`` each:
+
+    0. the interior pair (the infinite lines' closest points, when both lie strictly inside the
+       segments and the lines are at least ``INTERIOR_MIN_SIN`` from parallel); ``D = inf`` and
+       ``s = t = nan`` when there is none;
+    1. s = lo1 (end of segment 1) against segment 2;   2. s = hi1 against segment 2;
+    3. t = lo2 (end of segment 2) against segment 1;   4. t = hi2 against segment 1.
+
+    The segment distance is the minimum of the five (the minimiser of a convex quadratic over a
+    box is interior or on an edge, and each edge is one end of a segment against the other).
+    Every branch is differentiable with the same envelope-theorem gradient: with
+    ``delta = p1 + s u1 - p2 - t u2``, ``dD/dp1 = 2 delta``, ``dD/du1 = 2 s delta``,
+    ``dD/dp2 = -2 delta``, ``dD/du2 = -2 t delta`` (an end's own parameter is a constant; the
+    other is the unique minimiser of a strictly convex function). Near parallel the closest pair
+    jumps between the branches from one instant to the next, so a constraint that keeps *all*
+    branches at d_safe holds there, where one linearised minimum does not.
+    Plain floats: cheaper than numpy on 3-vectors.
+    """
+    ax, ay, az = (p1.tolist() if hasattr(p1, "tolist") else p1)
+    ux, uy, uz = (u1.tolist() if hasattr(u1, "tolist") else u1)
+    bx, by, bz = (p2.tolist() if hasattr(p2, "tolist") else p2)
+    vx, vy, vz = (u2.tolist() if hasattr(u2, "tolist") else u2)
+    rx, ry, rz = ax - bx, ay - by, az - bz
+    b = ux * vx + uy * vy + uz * vz
+    c = ux * rx + uy * ry + uz * rz
+    f = vx * rx + vy * ry + vz * rz
+
+    def D(s: float, t: float) -> float:
+        dx = rx + s * ux - t * vx
+        dy = ry + s * uy - t * vy
+        dz = rz + s * uz - t * vz
+        return dx * dx + dy * dy + dz * dz
+
+    a = ux * ux + uy * uy + uz * uz  # 1 up to rounding; kept so that (s, t) are exact minimisers
+    e = vx * vx + vy * vy + vz * vz
+    out = []
+    # Interior: n = u1 x u2 = u1 x (u2 - sg u1), and u2 - sg u1 is exact (Sterbenz) when u2 is
+    # near +-u1, so |n|^2 = a e - b^2 = sin^2 is accurate even at 1e-12 rad, unlike 1 - b^2; and
+    # e u1 - b u2 = u2 x n, so s = (b f - c e) / |n|^2 = -(u2 x n) . r / |n|^2 loses no digits
+    # beyond the cancellation in the last dot product.
+    sg = 1.0 if b >= 0.0 else -1.0
+    dx, dy, dz = vx - sg * ux, vy - sg * uy, vz - sg * uz
+    nx, ny, nz = uy * dz - uz * dy, uz * dx - ux * dz, ux * dy - uy * dx
+    n2 = nx * nx + ny * ny + nz * nz
+    interior = (math.nan, math.nan, math.inf)
+    if n2 > INTERIOR_MIN_SIN * INTERIOR_MIN_SIN:
+        wx, wy, wz = vy * nz - vz * ny, vz * nx - vx * nz, vx * ny - vy * nx
+        s = -(wx * rx + wy * ry + wz * rz) / n2
+        t = (f + b * s) / e
+        if lo1 < s < hi1 and lo2 < t < hi2:
+            interior = (s, t, D(s, t))
+    out.append(interior)
+    for s in (lo1, hi1):
+        t = _clamp((f + b * s) / e, lo2, hi2)
+        out.append((s, t, D(s, t)))
+    for t in (lo2, hi2):
+        s = _clamp((b * t - c) / a, lo1, hi1)
+        out.append((s, t, D(s, t)))
+    return out
+
+
 def segment_params(p1: np.ndarray, u1: np.ndarray, lo1: float, hi1: float,
                    p2: np.ndarray, u2: np.ndarray, lo2: float, hi2: float) -> tuple[float, float]:
-    """Closest-point parameters (s, t) between segments p1 + s u1, s in [lo1, hi1] and
-    p2 + t u2, t in [lo2, hi2] (u1, u2 unit). Exact minimiser of the convex quadratic over the box;
-    handles parallel segments (then picks the minimiser closest to the middle of the overlap)."""
-    r = p1 - p2
-    b = float(u1 @ u2)
-    c = float(u1 @ r)
-    f = float(u2 @ r)
-    denom = 1.0 - b * b  # a = e = 1 for unit directions
-    if denom > 1e-12:
-        s = _clamp((b * f - c) / denom, lo1, hi1)
-    else:
-        # Parallel: every s in the overlap is a minimiser; take the overlap's middle so the choice
-        # is continuous with the near-parallel solutions on average and symmetric in the inputs.
-        # Project segment 2's ends onto line 1: t = s*b + f  <=>  s = (t - f) * b (b = +-1).
-        a0, a1 = sorted(((lo2 - f) * b, (hi2 - f) * b))
-        s = _clamp(0.5 * (max(lo1, a0) + min(hi1, a1)), lo1, hi1)
-    t = b * s + f
-    if t < lo2:
-        t = lo2
-        s = _clamp(b * t - c, lo1, hi1)
-    elif t > hi2:
-        t = hi2
-        s = _clamp(b * t - c, lo1, hi1)
+    """Closest-point parameters (s, t) between two segments: the branch of least distance
+    (see ``segment_branches``; for parallel overlapping segments, an end of the overlap)."""
+    s, t, _ = min(segment_branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2), key=lambda x: x[2])
     return s, t
 
 

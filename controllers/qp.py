@@ -174,11 +174,10 @@ class TeleopQP:
         self._drift_b = np.zeros(self.m)             # predicted slack terms of the previous step
         self._drift_b_next = np.zeros(self.m)
         self._have_prev = False
-        # Segment-segment distances are only piecewise smooth (closest points jump between the
-        # ends of an overlap near parallelism), so a one-step prediction can miss by a first-order
-        # amount there: those rows keep the plain VFI. Planes, points and lines are smooth.
-        self._drift_rows = np.array([0.0 if c.kind == "line_line" else 1.0 for c in self.constraints
-                                     for _ in range(c.rows)])
+        # Rows that are not one smooth function over a step (the interior branch of a segment
+        # distance, which appears and disappears) keep the plain VFI; the others are compensated.
+        self._drift_rows = np.array([1.0 if c.smooth_rows is None or c.smooth_rows[r] else 0.0
+                                     for c in self.constraints for r in range(c.rows)])
         self._q_prev = np.zeros(self.n)
         self.W = np.zeros((self.m, self.n))
         self.w = np.zeros(self.m)

@@ -86,15 +86,19 @@ def test_segment_gradients_fd(p1, u1, p2, u2):
     args = (-0.3, 0.0)
     D, g, s, t = G.segment_segment(p1, u1, *args, p2, u2, *args)
     if abs(abs(u1 @ u2) - 1.0) < 1e-6:
-        return  # exactly-parallel kinks are covered by the parallel tests below
+        return  # near parallel: covered with exact arithmetic in test_shaft_shaft.py
     f1 = lambda y: G.segment_segment(y, u1, *args, p2, u2, *args)[0]
     f2 = lambda y: G.segment_segment(p1, u1, *args, y, u2, *args)[0]
     fu1 = lambda v: G.segment_segment(p1, v, *args, p2, u2, *args)[0]
     fu2 = lambda v: G.segment_segment(p1, u1, *args, p2, v, *args)[0]
-    assert np.allclose(fd(f1, p1), g, atol=2e-6)
-    assert np.allclose(fd(f2, p2), -g, atol=2e-6)
-    assert np.allclose(fd_dir(fu1, u1), np.cross(u1, s * g), atol=2e-6)
-    assert np.allclose(fd_dir(fu2, u2), np.cross(u2, -t * g), atol=2e-6)
+    # The distance is C1 but its curvature jumps where the closest pair moves from one branch to
+    # another (an end starts or stops being the closest): a small step keeps the central
+    # difference's error there (h times the jump) below the tolerance.
+    h = 1e-7
+    assert np.allclose(fd(f1, p1, h), g, atol=2e-6)
+    assert np.allclose(fd(f2, p2, h), -g, atol=2e-6)
+    assert np.allclose(fd_dir(fu1, u1, h), np.cross(u1, s * g), atol=2e-6)
+    assert np.allclose(fd_dir(fu2, u2, h), np.cross(u2, -t * g), atol=2e-6)
 
 
 @pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-9, 1e-6, 1e-4, -1e-9, -1e-6])
@@ -131,11 +135,14 @@ def test_no_jump_through_parallel():
     assert np.max(np.abs(np.diff(d))) <= 0.3 * (angles[1] - angles[0]) + 1e-12
 
 
-def test_parallel_overlap_picks_middle():
+def test_parallel_overlap_gives_an_end_of_the_overlap():
+    """Parallel overlapping segments: every pair across the overlap is closest; the branches give
+    an end of the overlap (where a rotation would first close the gap)."""
     s, t = G.segment_params(np.zeros(3), np.array([0, 0, 1.0]), -0.3, 0.0,
                             np.array([0.01, 0, -0.1]), np.array([0, 0, 1.0]), -0.3, 0.0)
-    # overlap on line 1 is s in [-0.3, -0.1]: middle -0.2; t is the matching point on line 2
-    assert np.isclose(s, -0.2) and np.isclose(t, -0.1)
+    # overlap on line 1 is s in [-0.3, -0.1]; t is the matching point on line 2
+    assert np.isclose(s, -0.3) or np.isclose(s, -0.1)
+    assert np.isclose(t, s + 0.1)
 
 
 def test_point_plane():

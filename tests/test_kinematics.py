@@ -111,12 +111,17 @@ def _constraints():
     ]
 
 
-def _h(c, dist, k):
-    """Distance-like function the row is built on, and the row scale sigma (see constraints)."""
+def _h(c, dist, k, slack=None):
+    """Distance-like function the row is built on, and the row scale sigma (see constraints).
+    A segment pair has a row per branch: its h is the branch's own squared distance, read back
+    from the row's slack (h - d_safe^2), not the reported (minimum) distance."""
     d = dist[k]
     if isinstance(c, C.PointPlane):
         return d, 1.0
-    return d * d, 2.0 * max(d, c.d_safe, 1e-4)
+    if isinstance(c, C.LineLine):
+        D = slack[k] + c.d_safe ** 2
+        return D, 2.0 * max(np.sqrt(D), c.d_safe, C.ROW_SCALE_FLOOR)
+    return d * d, 2.0 * max(d, c.d_safe, C.ROW_SCALE_FLOOR)
 
 
 def _move(cons, dt):
@@ -162,7 +167,7 @@ def test_constraint_rows_predict_distance_rate(scene, seed):
             w = np.zeros(c.rows)
             dist = np.zeros(c.rows)
             c.evaluate(kins, W, w, dist)
-            out.append((W, w, dist))
+            out.append((W, w, dist, c.slack.copy()))
         return out
 
     now = evaluate(0.0)
@@ -172,11 +177,16 @@ def test_constraint_rows_predict_distance_rate(scene, seed):
     minus = evaluate(-1.0)
     _move(cons, EPS)
     qdot = np.concatenate(qdots)
-    for c, (W, w, dist), (_, _, dp), (_, _, dm) in zip(cons, now, plus, minus):
+    rows_checked = 0
+    for c, (W, w, dist, g), (_, _, dp, gp), (_, _, dm, gm) in zip(cons, now, plus, minus):
         for r in range(c.rows):
-            h, sigma = _h(c, dist, r)
-            hp, _ = _h(c, dp, r)
-            hm, _ = _h(c, dm, r)
+            if isinstance(c, C.LineLine) and g[r] >= C.INACTIVE_ROW_BOUND:
+                assert not W[r].any()  # no interior pair: the row cannot bind
+                continue
+            rows_checked += 1
+            h, sigma = _h(c, dist, r, g)
+            hp, _ = _h(c, dp, r, gp)
+            hm, _ = _h(c, dm, r, gm)
             fd_rate = (hp - hm) / (2 * EPS)
             if c.zone == C.RESTRICTED:
                 pred = sigma * (w[r] - W[r] @ qdot)
@@ -184,6 +194,7 @@ def test_constraint_rows_predict_distance_rate(scene, seed):
                 pred = sigma * (W[r] @ qdot - w[r])
             assert np.isfinite(pred)
             assert abs(pred - fd_rate) <= 1e-6 + 1e-5 * abs(fd_rate), (c.names[r], pred, fd_rate)
+    assert rows_checked >= sum(c.rows for c in cons) - 2  # at most the two interior rows skipped
 
 
 @pytest.mark.parametrize("zone", [C.RESTRICTED, C.SAFE])
