@@ -38,6 +38,8 @@ def _progress_printer(stream=sys.stderr):
 
 
 def _run(args) -> int:
+    from controllers.qp import validate_beta
+
     from . import config as C
     from .realtime import RealtimeSettings
 
@@ -49,8 +51,10 @@ def _run(args) -> int:
     if args.scenario:
         cfg.scenario = args.scenario
     if args.beta is not None:
-        if not 0.0 <= args.beta <= 1.0:
-            print(f"teleop-bridge: --beta: expected a number in [0, 1], found {args.beta}", file=sys.stderr)
+        try:
+            validate_beta(args.beta)
+        except ValueError as exc:
+            print(f"teleop-bridge: --beta: {exc}", file=sys.stderr)
             return 3
         cfg.beta = args.beta
     if args.duration is not None:
@@ -133,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the bridge (default: scenario dvrk-priority, beta 0.5, simulated)")
     r.add_argument("--config", help="TOML configuration file (see deploy/examples/)")
     r.add_argument("--scenario", choices=["dvrk-priority", "infant-peg-transfer"])
-    r.add_argument("--beta", type=float, help="robot priority weight in [0, 1] (Table I: 0.5, 0.99, 0.01)")
+    r.add_argument("--beta", type=float, help="robot priority weight in (0, 1) (Table I: 0.5, 0.99, 0.01)")
     r.add_argument("--duration", type=float, help="seconds to run (default: the scenario's script)")
     r.add_argument("--realtime", action="store_true", help="run on the real clock instead of simulated time")
     r.add_argument("--summary", help="write the summary JSON here (default: in the run folder)")

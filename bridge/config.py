@@ -1,7 +1,7 @@
 """Configuration: one TOML file, validated up front.
 
 Every error names the file, the key path, what was expected and what was found, e.g.
-``run.toml: controller.beta: expected a number in [0, 1], found 1.5``. Unknown keys are errors
+``run.toml: beta: expected a number in (0, 1), found 1.5``. Unknown keys are errors
 too (a typo must not silently fall back to a default). See ``deploy/examples/*.toml``.
 """
 from __future__ import annotations
@@ -37,16 +37,17 @@ class RunConfig:
     source: str = "<defaults>"
 
 
-def _num(lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
+def _num(lo=-math.inf, hi=math.inf, lo_open=False, integer=False, hi_open=False):
     def check(v):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
             return False
         if not math.isfinite(v):
             return False
-        return (v > lo if lo_open else v >= lo) and v <= hi
+        return (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
     lo_s = "(" if lo_open else "["
+    hi_s = ")" if hi_open else "]"
     what = "an integer" if integer else "a number"
-    return check, f"{what} in {lo_s}{lo:g}, {hi:g}]"
+    return check, f"{what} in {lo_s}{lo:g}, {hi:g}{hi_s}"
 
 
 _BOOL = (lambda v: isinstance(v, bool), "true or false")
@@ -54,7 +55,7 @@ _NONE_OR_INT = (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >
 
 _TOP = {
     "scenario": (lambda v: v in SCENARIOS, "one of " + ", ".join(SCENARIOS)),
-    "beta": _num(0.0, 1.0),
+    "beta": _num(0.0, 1.0, lo_open=True, hi_open=True),  # see controllers.qp.validate_beta
     "duration_s": _num(0.0, 24 * 3600.0, lo_open=True),
     "realtime": _BOOL,
 }

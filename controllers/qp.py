@@ -67,12 +67,26 @@ def rotation_term(r: np.ndarray, r_d: np.ndarray) -> tuple[float, list[float], f
     return sigma, [h * x, h * y, h * z], angle
 
 
+def validate_beta(beta: float) -> float:
+    """beta in the open interval (0, 1), or ValueError saying why.
+
+    Lambda is weighted by the robot weight too (the paper's cost), so at beta = 0 or 1 one robot's
+    objective block is zero: its motion is arbitrary whenever a constraint couples it to the other
+    robot (the solver may move it anywhere the constraints allow). Near-absolute priority is
+    beta = 0.99 or 0.01 (Table I)."""
+    if not (isinstance(beta, (int, float)) and 0.0 < beta < 1.0):
+        raise ValueError(f"beta must be in (0, 1), got {beta}: at 0 or 1 one robot's objective vanishes "
+                         "and its motion is undetermined when a coupling constraint binds "
+                         "(use 0.99 or 0.01 for near-absolute priority)")
+    return float(beta)
+
+
 @dataclass
 class QPConfig:
     """Problem (6) parameters (Table II names) and solver settings."""
 
     alpha: float = 0.99
-    beta: float = 0.5                       # two robots: weights (beta, 1-beta)
+    beta: float = 0.5                       # two robots: weights (beta, 1-beta), beta in (0, 1)
     weights: Sequence[float] | None = None  # more than two robots: one weight per robot
     eta: float = 1.0                        # 1/s, kinematic controller gain
     lambdas: Sequence[Sequence[float]] | None = None  # Lambda diagonal per robot
@@ -93,12 +107,15 @@ class QPConfig:
     def validate(self, n_robots: int) -> None:
         if not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
-        if not 0.0 <= self.beta <= 1.0:
-            raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        validate_beta(self.beta)
         if self.eta < 0 or not math.isfinite(self.eta):
             raise ValueError(f"eta must be finite and >= 0, got {self.eta}")
-        if self.weights is not None and len(self.weights) != n_robots:
-            raise ValueError(f"weights needs {n_robots} entries, got {len(self.weights)}")
+        if self.weights is not None:
+            if len(self.weights) != n_robots:
+                raise ValueError(f"weights needs {n_robots} entries, got {len(self.weights)}")
+            if not all(math.isfinite(x) and x > 0.0 for x in self.weights):
+                raise ValueError(f"every robot weight must be finite and > 0, got {list(self.weights)}: "
+                                 "a zero weight leaves that robot's motion undetermined")
 
     def robot_weights(self, n_robots: int) -> np.ndarray:
         if self.weights is not None:

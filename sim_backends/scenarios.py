@@ -5,7 +5,7 @@
   right tool (where the paper's triangle started), which makes the left shaft push on the right
   shaft; the run ends with the left operator holding, pushing, at that peg. The right operator
   keeps the right tool on the central peg. Constraints: shaft-shaft, right tool tip vs board,
-  joint limits. Run for any beta in [0, 1] (the paper: 0.5, 0.99, 0.01).
+  joint limits. Run for any beta in (0, 1) (the paper: 0.5, 0.99, 0.01).
 - ``infant-peg-transfer`` (paper Sec. V-B): two 7-DOF infant-surgery arms, each shaft through its
   entry sphere, a cuboid per tool tip, joint limits, motion scaling 1/3. The operators pass pegs
   from the left side of the board to the right, hand over in the middle, and press against the
@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers import quaternion as Q
+from controllers.qp import validate_beta
 from drivers.mock import MockSlave, ScriptedMaster
 from sim_backends import scenes
 from sim_backends.operator import ScriptedOperator, SimMaster, Waypoint
@@ -128,8 +129,7 @@ def dvrk_priority(beta: float = 0.5, opt: SimOptions | None = None, period_s: fl
                   t0: float = 1.0, eta: float = 20.0, eta_d: float = 5.0, time_limit_s: float = 0.0,
                   hold_s: float = DVRK_HOLD_S, drift_compensation: bool = True) -> Scenario:
     opt = opt or SimOptions()
-    if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"beta must be in [0, 1], got {beta}")
+    validate_beta(beta)
     sc = scenes.dvrk_scene(beta=beta, eta=eta, eta_d=eta_d, time_limit_s=time_limit_s)
     sc.config.drift_compensation = drift_compensation
     t_home, r_home = sc.home_targets()
@@ -165,8 +165,7 @@ def infant_peg_transfer(beta: float = 0.5, opt: SimOptions | None = None, period
                         t0: float = 1.0, entry_radius: float = 0.002, eta: float = 80.0, eta_d: float = 1.0,
                         time_limit_s: float = 0.0, transfers: int = 3, drift_compensation: bool = True) -> Scenario:
     opt = opt or SimOptions()
-    if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"beta must be in [0, 1], got {beta}")
+    validate_beta(beta)
     sc = scenes.infant_scene(entry_radius=entry_radius, eta=eta, eta_d=eta_d, time_limit_s=time_limit_s)
     sc.config.beta = beta
     sc.config.drift_compensation = drift_compensation

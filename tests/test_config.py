@@ -48,8 +48,10 @@ servo_bandwidth_hz = 40.0
 
 
 @pytest.mark.parametrize("text, key, expected", [
-    ("beta = 1.5", "beta", "a number in [0, 1]"),
-    ('beta = "half"', "beta", "a number in [0, 1]"),
+    ("beta = 1.5", "beta", "a number in (0, 1)"),
+    ('beta = "half"', "beta", "a number in (0, 1)"),
+    ("beta = 0.0", "beta", "a number in (0, 1)"),
+    ("beta = 1", "beta", "a number in (0, 1)"),
     ('scenario = "surgery"', "scenario", "one of dvrk-priority, infant-peg-transfer"),
     ("[loop]\nperiod_s = 0", "loop.period_s", "a number in [0.0001, 0.1]"),
     ("[loop]\nperod_s = 0.001", "loop.perod_s", "one of the keys"),

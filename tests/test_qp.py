@@ -258,6 +258,37 @@ def test_config_validation():
     assert np.allclose(QPConfig(beta=0.99).robot_weights(2), [0.99, 0.01])
 
 
+@pytest.mark.parametrize("kw", [{"beta": 0.0}, {"beta": 1.0}, {"weights": [0.5, 0.0, 0.5]},
+                                {"weights": [0.5, -0.1, 0.6]}, {"weights": [0.5, float("nan"), 0.5]}])
+def test_a_robot_without_objective_is_rejected(kw):
+    """beta = 0 or 1 (or a zero robot weight) zeroes that robot's whole objective block, Lambda
+    included, so its motion would be arbitrary whenever a coupling constraint binds (at beta = 1
+    the right tip moved 31 mm when the left target was pushed into it). Rejected, saying why."""
+    n = 3 if "weights" in kw else 2
+    with pytest.raises(ValueError, match="undetermined"):
+        QPConfig(**kw).validate(n)
+    if "beta" in kw:
+        with pytest.raises(ValueError, match="undetermined"):
+            dvrk_scene(beta=kw["beta"]).make_qp()
+
+
+def test_near_absolute_priority_keeps_the_low_priority_robot_determined():
+    """beta = 0.999 (the closest to absolute priority a user may ask for): the right tool gives
+    way to the left one by what the constraint needs, not by an arbitrary amount."""
+    qp, sc = _tip_tip_qp(0.999)
+    t0, r0 = sc.home_targets()
+    td = [t0[0] + [0.005, 0.0, 0.0], t0[1]]  # only the left target pushes 5 mm into the right tip
+    qs = [q.copy() for q in sc.q0]
+    for _ in range(3000):
+        res = qp.step(qs, td, r0)
+        assert res.ok
+        qs = integrate(qp, qs, res.qdot)
+    res = qp.step(qs, td, r0)
+    e = res.translation_error * 1e3
+    assert e[0] < 0.05                  # the high-priority tool tracks
+    assert abs(e[1] - 5.0) < 0.1        # the other gives way by the 5 mm needed, no more
+
+
 def test_three_robots_with_a_weight_each():
     """Problem (6) for N = 3: one weight per robot; the heaviest-weighted robot tracks best when
     all three must separate along shared constraints."""

@@ -107,7 +107,9 @@ def test_cli_run_writes_summary_plots_and_events(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["run", "--beta", "1.5"], "--beta: expected a number in [0, 1], found 1.5"),
+    (["run", "--beta", "1.5"], "--beta: beta must be in (0, 1), got 1.5"),
+    (["run", "--beta", "1"], "--beta: beta must be in (0, 1), got 1.0: at 0 or 1 one robot's objective vanishes"),
+    (["run", "--beta", "0"], "use 0.99 or 0.01 for near-absolute priority"),
     (["run", "--duration", "-1"], "--duration: expected seconds > 0"),
 ])
 def test_cli_rejects_bad_arguments_clearly(argv, message, capsys):
