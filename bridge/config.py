@@ -96,6 +96,8 @@ _SIM = {
     "velocity_feedforward": _BOOL,
     "hand_stiffness": _num(0.0, 1e5, lo_open=True),
     "tremor_rms_m": _num(0.0, 0.01),
+    "hard_stop_margin_rad": _num(0.0, 1.0),
+    "hard_stop_margin_m": _num(0.0, 0.1),
 }
 _SECTIONS = {"loop": _LOOP, "controller": _CONTROLLER, "teleop": _TELEOP, "sim": _SIM}
 

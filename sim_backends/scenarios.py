@@ -4,8 +4,10 @@
   starts at the first peg, visits four more clockwise and closes the loop at the peg next to the
   right tool (where the paper's triangle started), which makes the left shaft push on the right
   shaft; the run ends with the left operator holding, pushing, at that peg. The right operator
-  keeps the right tool on the central peg. Constraints: shaft-shaft, right tool tip vs board,
-  joint limits. Run for any beta in (0, 1) (the paper: 0.5, 0.99, 0.01).
+  keeps the right tool on the central peg, except once early in the run (while the left tool is
+  at pegs 1-3, far from it), when it presses the tip into the board for ``board_press_s`` s (the
+  board plane holds it at d_safe) and comes back. Constraints: shaft-shaft, right tool tip vs
+  board, joint limits. Run for any beta in (0, 1) (the paper: 0.5, 0.99, 0.01).
 - ``infant-peg-transfer`` (paper Sec. V-B): two 7-DOF infant-surgery arms, each shaft through its
   entry sphere, a cuboid per tool tip, joint limits, motion scaling 1/3. The operators pass pegs
   from the left side of the board to the right, hand over in the middle, and press against the
@@ -46,6 +48,11 @@ class SimOptions:
     hand_stiffness: float = 300.0        # N/m, operator's grip on the master handle
     tremor_rms_m: float = 0.0003         # m at the master (divided by the scaling at the slave)
     driver: str = "sim"                  # "sim" (servo model) or "mock" (ideal devices)
+    # The servo's mechanical hard stops sit this far beyond the model's joint limits (the limits
+    # the controller keeps to), so a joint that overshoots a model limit shows in the encoder-based
+    # joint-limit summary instead of being clipped at exactly that limit. 0 = stops at the limits.
+    hard_stop_margin_rad: float = 0.05   # rad, revolute joints
+    hard_stop_margin_m: float = 0.005    # m, prismatic joints
 
 
 @dataclass
@@ -71,17 +78,28 @@ def _to_master(p_slave, slave_start, master_start, scale, R_reg) -> np.ndarray:
     return master_start + R_reg.T @ (np.asarray(p_slave, float) - slave_start) / scale
 
 
+def hard_stops(kin, opt: SimOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The simulated servo's hard stops for robot ``kin``: its model joint limits widened by
+    ``opt.hard_stop_margin_rad`` (revolute) / ``opt.hard_stop_margin_m`` (prismatic)."""
+    margin = np.array([opt.hard_stop_margin_m if t == "P" else opt.hard_stop_margin_rad for t in kin.joint_types])
+    if not (np.all(np.isfinite(margin)) and np.all(margin >= 0.0)):
+        raise ValueError(f"hard-stop margins must be finite and >= 0, got {opt.hard_stop_margin_rad!r} rad, "
+                         f"{opt.hard_stop_margin_m!r} m")
+    return kin.q_min - margin, kin.q_max + margin
+
+
 def _slaves(scene, opt: SimOptions, period_s: float, clock=None) -> list:
     out = []
     for k, q in zip(scene.kins, scene.q0):
         if opt.driver == "mock":
             out.append(MockSlave(k.name, k.n, q0=q, clock=clock))
         elif opt.driver == "sim":
+            stop_min, stop_max = hard_stops(k, opt)
             out.append(SimSlave(k.name, k.joint_types, q, bandwidth_hz=opt.servo_bandwidth_hz,
                                 delay_cycles=opt.delay_cycles, period_s=period_s,
                                 quantization_rad=opt.quantization_rad, quantization_m=opt.quantization_m,
                                 clock=clock, velocity_feedforward=opt.velocity_feedforward,
-                                q_min=k.q_min, q_max=k.q_max))
+                                q_min=stop_min, q_max=stop_max))
         else:
             raise ValueError(f"simulated scenarios run on driver 'sim' or 'mock', not {opt.driver!r}")
     return out
@@ -123,11 +141,18 @@ def _operator(start, waypoints, quat, opt: SimOptions, seed: int, events, v=0.05
 DVRK_SCALE = 0.5
 DVRK_PUSH_MM = 16.0      # the left operator aims this far beyond the last peg (slave space)
 DVRK_HOLD_S = 5.0        # and holds there, pushing, for this long
+# The right operator leaves the central peg once, early (while the left tool is on the far side of
+# the board, pegs 1-3), and presses the tip into the board: the board plane becomes active and the
+# tip rests at d_safe above it; then it returns to the central peg, long before the push at peg 5.
+DVRK_BOARD_PRESS_MM = 5.0        # aimed this far below the board surface (slave space)
+DVRK_BOARD_PRESS_START_S = 3.0   # script time the right hand starts down
+DVRK_BOARD_PRESS_HOLD_S = 2.0    # pressing for this long (the VFI settles on d_safe at eta_d = 5/s)
 
 
 def dvrk_priority(beta: float = 0.5, opt: SimOptions | None = None, period_s: float = 0.001, clock=None,
                   t0: float = 1.0, eta: float = 20.0, eta_d: float = 5.0, time_limit_s: float = 0.0,
-                  hold_s: float = DVRK_HOLD_S, drift_compensation: bool = True) -> Scenario:
+                  hold_s: float = DVRK_HOLD_S, drift_compensation: bool = True,
+                  board_press_s: float = DVRK_BOARD_PRESS_HOLD_S) -> Scenario:
     opt = opt or SimOptions()
     validate_beta(beta)
     sc = scenes.dvrk_scene(beta=beta, eta=eta, eta_d=eta_d, time_limit_s=time_limit_s)
@@ -146,7 +171,23 @@ def dvrk_priority(beta: float = 0.5, opt: SimOptions | None = None, period_s: fl
     wps.append(Waypoint(_to_master(push, t_home[0], m0[0], DVRK_SCALE, R), hold_s=hold_s))
     present = [(0.0, "operator_present", True)]
     left = _operator(m0[0], wps, _master_quat(r_home[0], R), opt, 1, present)
-    right = _operator(m0[1], [Waypoint(m0[1], hold_s=left.duration)], _master_quat(r_home[1], R), opt, 2, present)
+    # right: hold on the central peg, press the board once (board_press_s > 0), back to the peg
+    press = t_home[1].copy()
+    press[2] = sc.meta["board_z"] - DVRK_BOARD_PRESS_MM * 1e-3
+    delay = 0.3
+    if board_press_s > 0.0:
+        wpr = [Waypoint(m0[1], hold_s=DVRK_BOARD_PRESS_START_S - delay),
+               Waypoint(_to_master(press, t_home[1], m0[1], DVRK_SCALE, R), hold_s=board_press_s),
+               Waypoint(m0[1], hold_s=left.duration)]
+    else:
+        wpr = [Waypoint(m0[1], hold_s=left.duration)]
+    right = _operator(m0[1], wpr, _master_quat(r_home[1], R), opt, 2, present, delay=delay)
+    board_press = None
+    if board_press_s > 0.0:
+        # script times: leaves the peg, reaches the press target, leaves it, back on the peg
+        (_, t_leave), (t_press, t_release), (t_back, _) = right.waypoint_times
+        board_press = {"target": press.tolist(), "start_s": t_leave, "pressing_s": [t_press, t_release],
+                       "back_s": t_back}
     slaves = _slaves(sc, opt, period_s, clock)
     masters = [_master("MTML", left, opt, t0, clock), _master("MTMR", right, opt, t0, clock)]
     pairs = [dict(name=side, master=m, robot=i, scale=DVRK_SCALE, R_registration=R, eta_f=350.0, eta_v=10.0,
@@ -154,7 +195,8 @@ def dvrk_priority(beta: float = 0.5, opt: SimOptions | None = None, period_s: fl
     return Scenario("dvrk-priority", sc, slaves, pairs, duration_s=left.duration + 0.5,
                     operators={"left": left, "right": right},
                     meta={"beta": beta, "pegs": [p.tolist() for p in pegs], "push_target": push.tolist(),
-                          "hold_s": hold_s, "scale": DVRK_SCALE})
+                          "hold_s": hold_s, "scale": DVRK_SCALE, "board_press": board_press,
+                          "push_s": list(left.waypoint_times[-1])})
 
 
 # ----------------------------------------------------------------------------- infant

@@ -9,7 +9,10 @@ so the state is exact at any read time, whatever the spacing of reads.
 A command written in cycle k (cycles are counted by reads) starts acting at the read of cycle
 ``k + delay_cycles``. Reported positions are quantized like encoders; the true state is kept
 (``true_position``). Hard stops ``q_min``/``q_max`` clip the state and zero the velocity; with stops
-the servo is stepped in closed form at ``period_s`` so a stop is never jumped over.
+the servo is stepped in closed form at ``period_s`` so a stop is never jumped over. They are the
+arm's mechanical stops, not the controller's joint limits: the scenarios put them beyond the model
+limits (``SimOptions.hard_stop_margin_rad`` / ``_m``) so that a joint overshooting a model limit
+shows in the encoder readings instead of being clipped at exactly that limit.
 States, watchdog, command checks and fault injection are those of ``drivers.mock.EmulatedSlave``.
 Units: rad for "R" joints, m for "P" joints, s.
 """

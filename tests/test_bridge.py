@@ -117,6 +117,117 @@ def test_fault_matrix(kind, idx, fault, params, code, is_global):
     assert (rec.state[rec.n - 1] == TeleopState.FOLLOWING).all(), [e.as_dict() for e in b.events]
 
 
+# --------------------------------------------------------------------------- watchdogs the matrix leaves out
+T_ENABLE = 2.0
+
+
+def _assert_global_safe_state(b, runner, slaves, masters, code, source, t_bad):
+    """The whole bridge is in its safe state from the cycle that saw the bad data until the
+    explicit enable at T_ENABLE: one fault event (this code, this device), every pair FAULT,
+    every slave's setpoint frozen with zero velocity, every master at exactly zero force.
+    Returns the fault event."""
+    rec = b.recorder
+    row = lambda t_abs: int(np.searchsorted(rec.t[:rec.n], t_abs - 1e-9))  # noqa: E731
+    k_bad = row(t_bad)
+    assert (rec.state[k_bad - 1] == TeleopState.FOLLOWING).all()  # it was following before
+    bad = [e for e in b.events if e.level in ("fault", "warning") and e.t >= t_bad - 1e-9]
+    assert len(bad) == 1, [e.as_dict() for e in bad]
+    ev = bad[0]
+    assert (ev.level, ev.code, ev.source) == ("fault", code, source), ev.as_dict()
+    k_fault = row(ev.t)
+    assert k_fault == k_bad            # caught in the cycle that read the bad data
+    k_enable = row(runner.t_start + T_ENABLE)
+    assert (rec.state[k_fault:k_enable] == TeleopState.FAULT).all()  # latched until the enable
+    assert (rec.state[k_enable] != TeleopState.FAULT).all()
+    assert np.all(rec.force[k_fault:k_enable] == 0.0)
+    t_fault, t_enable = ev.t, rec.t[k_enable]
+    for s in slaves:
+        before = [c for (tt, c) in s.commands if tt < t_fault]
+        after = [c for (tt, c) in s.commands if t_fault <= tt < t_enable]
+        assert before and len(after) >= 0.9 * (t_enable - t_fault) / DT  # still commanded: held, not dropped
+        # frozen at the last setpoint before the fault (nothing derived from the bad reading)
+        assert all(np.array_equal(c.position, before[-1].position) for c in after)
+        assert all(np.all(c.velocity == 0.0) for c in after)
+    for m in masters:
+        after = [c for (tt, c) in m.commands if t_fault <= tt < t_enable]
+        assert after and all(np.all(c.force == 0.0) and np.all(c.torque == 0.0) for c in after)
+    return ev
+
+
+def _displace_encoders(slave, at, joint, offset):
+    """From clock time ``at`` on, ``slave``'s encoders read ``joint`` ``offset`` (rad or m) away
+    from where it was commanded (the arm knocked aside, a joint the servo cannot hold): the
+    measured position no longer follows the setpoint. Until a re-enable re-captures the setpoint."""
+    real = slave.read
+    state = {"displaced": True}
+
+    def read(now):
+        snap = real(now)
+        if now >= at and state["displaced"] and snap.stamp > 0.0:
+            snap.position = snap.position.copy()
+            snap.position[joint] += offset
+        return snap
+
+    slave.read = read
+    return state
+
+
+TRACKING = [
+    # (slave, joint, offset, fault expected): dVRK PID limits 0.5 rad (yaw, pitch, wrist) / 0.05 m (insertion)
+    (1, 0, 0.55, True),
+    (0, 2, -0.06, True),
+    (1, 4, -0.52, True),
+    (0, 0, 0.45, False),
+    (1, 2, 0.045, False),
+]
+
+
+@pytest.mark.parametrize("idx, joint, offset, faults", TRACKING,
+                         ids=[f"slave{i}-joint{j + 1}-{o:+g}" for i, j, o, _ in TRACKING])
+def test_tracking_error_watchdog(idx, joint, offset, faults):
+    """Measured encoder position too far from the setpoint (dVRK PID tracking-error limits):
+    FAULT, slaves held, masters at zero force, one `tracking_error` event naming the slave and
+    the joint. Within the limit (and with the other joint type's limit, which a rad/m mix-up
+    would use) the bridge keeps following."""
+    b, runner, slaves, masters = make()
+    t_bad = runner.clock.now() + T_FAULT
+    displaced = _displace_encoders(slaves[idx], t_bad, joint, offset)
+
+    def reenable(br):
+        displaced["displaced"] = False  # the arm is back where it should be; the operator re-enables
+        br.enable()
+
+    runner.run(3.0, actions=[(T_ENABLE, reenable)] if faults else [])
+    rec = b.recorder
+    if not faults:
+        assert not [e for e in b.events if e.level in ("fault", "warning")], [e.as_dict() for e in b.events]
+        assert (rec.state[cycle_of(b, 0.5):rec.n] == TeleopState.FOLLOWING).all()
+        return
+    ev = _assert_global_safe_state(b, runner, slaves, masters, "tracking_error", slaves[idx].name, t_bad)
+    assert f"joint {joint + 1} " in ev.message and f"{abs(offset):.4f}" in ev.message
+    # recovery through the explicit enable only
+    assert (rec.state[rec.n - 1] == TeleopState.FOLLOWING).all(), [e.as_dict() for e in b.events]
+
+
+NOT_ENABLED = [(0, "pause"), (1, "disable"), (1, "pause")]
+
+
+@pytest.mark.parametrize("idx, command", NOT_ENABLED, ids=[f"slave{i}-{c}" for i, c in NOT_ENABLED])
+def test_slave_not_enabled_watchdog(idx, command):
+    """A slave that stops being ENABLED while teleoperating (paused or disabled on the arm's side,
+    still streaming fresh, finite joint states): FAULT, slaves held, masters at zero force, one
+    `slave_not_enabled` event naming the slave; left only by an explicit enable."""
+    b, runner, slaves, masters = make()
+    runner.run(3.0, actions=[(T_FAULT, lambda br: slaves[idx].request_state(command)),
+                             (T_ENABLE, lambda br: br.enable())])
+    # the request is applied by the slave's next read, in the cycle of the action
+    t_bad = b.recorder.t[cycle_of(b, T_FAULT)]
+    ev = _assert_global_safe_state(b, runner, slaves, masters, "slave_not_enabled", slaves[idx].name, t_bad)
+    assert ("paused" if command == "pause" else "disabled") in ev.message.lower()
+    rec = b.recorder
+    assert (rec.state[rec.n - 1] == TeleopState.FOLLOWING).all(), [e.as_dict() for e in b.events]
+
+
 def test_fault_is_left_only_by_explicit_enable():
     b, runner, slaves, masters = make()
     slaves[0].inject("nan", at=runner.clock.now() + 0.5, duration=0.1)

@@ -39,12 +39,15 @@ alignment_tolerance_deg = 8.0
 [sim]
 driver = "mock"
 servo_bandwidth_hz = 40.0
+hard_stop_margin_rad = 0.02
+hard_stop_margin_m = 0.001
 """))
     assert cfg.scenario == "infant-peg-transfer" and cfg.beta == 0.3
     assert cfg.loop.period_s == 0.002 and cfg.loop.realtime.fifo_priority == 70 and cfg.loop.realtime.cpu == 1
     assert cfg.controller == {"entry_radius": 0.0025}
     assert math.isclose(cfg.teleop["alignment_tolerance"], math.radians(8.0))
     assert cfg.sim.driver == "mock" and cfg.sim.servo_bandwidth_hz == 40.0
+    assert cfg.sim.hard_stop_margin_rad == 0.02 and cfg.sim.hard_stop_margin_m == 0.001
 
 
 @pytest.mark.parametrize("text, key, expected", [
@@ -60,6 +63,7 @@ servo_bandwidth_hz = 40.0
     ("[controller]\nentry_radius = 0.002", "controller.entry_radius", "no such key for scenario dvrk-priority"),
     ("[sim]\ndriver = \"can402\"", "sim.driver", '"sim" or "mock"'),
     ("[sim]\nvelocity_feedforward = 1", "sim.velocity_feedforward", "true or false"),
+    ("[sim]\nhard_stop_margin_rad = -0.01", "sim.hard_stop_margin_rad", "a number in [0, 1]"),
     ("teleop = 3", "teleop", "a table"),
 ])
 def test_bad_values_name_file_key_expected_and_found(tmp_path, text, key, expected):

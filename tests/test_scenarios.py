@@ -4,12 +4,23 @@ Everything here is computed from the simulated encoder readings (servo lag, one 
 quantization), as the paper computed its figures from the robots' encoders.
 """
 import json
+import math
 
 import numpy as np
 import pytest
 
 from bridge import cli
+from bridge.clock import SimClock
+from bridge.recorder import Recorder, joint_limit_summary
+from bridge.runtime import LoopConfig, Runner
 from bridge.scenario_run import run_scenario
+from bridge.teleop import Bridge, PairConfig, TeleopParams, TeleopState
+from controllers import constraints as C
+from controllers import quaternion as Q
+from sim_backends.operator import ScriptedOperator, SimMaster, Waypoint
+from sim_backends.scenarios import SimOptions, dvrk_priority, hard_stops
+from sim_backends.scenes import dvrk_scene
+from sim_backends.servo import SimSlave
 
 HOLD_S = 3.0  # the left operator's push at the last peg (the full run holds 5 s)
 
@@ -40,7 +51,9 @@ def test_dvrk_beta_splits_the_final_tracking_errors(dvrk_runs, beta):
     frac_left = left / (left + right)
     assert abs(frac_left - (1.0 - beta)) <= 0.15, (left, right)
     assert s["constraints"]["shaft_shaft"]["max_violation_mm"] <= 0.05
-    assert s["constraints"]["right/board/+z"]["max_violation_mm"] <= 0.05
+    board = s["constraints"]["right/board/+z"]
+    assert board["max_violation_mm"] <= 0.05
+    assert board["min_distance_mm"] <= board["d_safe_mm"] + 0.05  # the right tool pressed the board
     assert all(j["max_violation"] == 0.0 for j in s["joint_limits"].values())
 
 
@@ -52,6 +65,133 @@ def test_dvrk_low_priority_left_tool_cannot_reach_the_last_peg(dvrk_runs):
     assert closest[0.99] < closest[0.5] < closest[0.01]
     forces = {b: r.summary["masters"]["MTML"]["force_N"]["max"] for b, r in dvrk_runs.items()}
     assert forces[0.01] > forces[0.5] > forces[0.99]
+
+
+def _row(res, name):
+    """(column of constraint row ``name`` in the encoder metrics, its constraint)."""
+    rows = [(n, c) for c in res.bridge.qp.constraints for n in c.names]
+    i = [n for n, _ in rows].index(name)
+    return i, rows[i][1]
+
+
+@pytest.mark.parametrize("beta", [0.5, 0.99, 0.01])
+def test_dvrk_right_tool_presses_the_board_and_rests_at_d_safe(dvrk_runs, beta):
+    """The right operator pushes the tip into the board (aimed 5 mm below it) once, early, while
+    the left tool is far away: the board plane is active and holds the tip at d_safe (2 mm) from
+    the encoders, the operator feels it (upward force), and the press is over long before the
+    left shaft's push at the last peg."""
+    res = dvrk_runs[beta]
+    m, rec, meta = res.metrics, res.bridge.recorder, res.scenario.meta
+    t = m["t"] - m["t"][0]                                    # script time (the loop starts with the scripts)
+    t_press, t_release = meta["board_press"]["pressing_s"]
+    col, plane = _row(res, "right/board/+z")
+    d_safe, board = plane.d_safe, m["dist"][:, col]
+    pressing = (t >= t_press + 1.0) & (t < t_release)        # after the VFI's approach (eta_d = 5/s)
+    assert pressing.sum() > 900
+    # held at d_safe, not beyond, while the operator's target lies beyond it
+    assert np.all(board[pressing] >= d_safe - 1e-5) and np.all(board[pressing] <= d_safe + 0.1e-3)
+    target_z = rec.t_d[m["idx"][pressing], 1, 2]
+    assert np.all(target_z < 0.0)                             # below the board surface: > d_safe past the limit
+    f = rec.force[m["idx"][pressing], 1]
+    fn = np.linalg.norm(f, axis=1)
+    assert np.all(fn > 1.0) and np.all(f[:, 2] > 0.95 * fn)   # the right master pushes the hand up
+    # before and after the press the board is far (the tip on the central peg, 10 mm up)
+    assert np.all(board[(t > 1.0) & (t < meta["board_press"]["start_s"])] > 9e-3)
+    back = meta["board_press"]["back_s"]
+    assert np.all(board[(t > back + 1.0) & (t < meta["push_s"][0])] > 9e-3)
+    peg = np.array(res.scenario.scene.meta["central_peg"])
+    assert np.linalg.norm(m["tips"][(t > back + 1.0) & (t < back + 3.0), 1] - peg, axis=1).max() < 1e-3
+    # no overlap with the push: the shafts are far apart while pressing and long after
+    names = [n for c in res.bridge.qp.constraints for n in c.names]
+    shafts = np.min(m["dist"][:, [i for i, n in enumerate(names) if n.startswith("shaft_shaft")]], axis=1)
+    d_shaft = res.scenario.scene.meta["d_safe"]
+    assert np.all(shafts[(t >= t_press) & (t <= back)] > d_shaft + 0.02)
+    assert t[np.argmax(shafts < d_shaft + 1e-3)] > back + 3.0
+
+
+# --------------------------------------------------------------------------- joint limits under teleoperation
+WRIST_YAW = 5          # PSM joint 6, outer_wrist_yaw, limits +-1.396 rad
+WRIST_RUN_S = 4.0
+
+
+def _wrist_into_limit(controller_margin: float = 0.0, opt: SimOptions | None = None):
+    """The dVRK scene through the bridge on simulated servos (hard stops beyond the model limits)
+    and simulated masters: the right operator turns the master handle 100 deg about the tool's x
+    axis, which asks the right wrist yaw for about -1.75 rad, past its -1.396 rad limit and past
+    the servo's hard stop. ``controller_margin`` < 0 gives the controller joint limits that much
+    wider than the model's (a wrong limit table)."""
+    opt = opt or SimOptions()
+    sc = dvrk_scene()
+    if controller_margin:
+        sc.constraints = [C.JointLimits(c.name, c.robot, eta_d=c.eta_d, margin=controller_margin)
+                          if c.kind == "joint_limits" and c.robot == 1 else c for c in sc.constraints]
+    t_home, r_home = sc.home_targets()
+    clock = SimClock(1.0)
+    t0 = clock.now()
+    slaves = [SimSlave(k.name, k.joint_types, q, bandwidth_hz=opt.servo_bandwidth_hz, delay_cycles=opt.delay_cycles,
+                       quantization_rad=opt.quantization_rad, quantization_m=opt.quantization_m, clock=clock,
+                       velocity_feedforward=opt.velocity_feedforward, q_min=lo, q_max=hi)
+              for k, q, (lo, hi) in zip(sc.kins, sc.q0, (hard_stops(k, opt) for k in sc.kins))]
+    masters = []
+    for i, r in enumerate(r_home):
+        wps = [Waypoint(np.zeros(3), hold_s=WRIST_RUN_S)]
+        if i == 1:
+            turned = Q.mul(r, Q.from_axis_angle([1.0, 0.0, 0.0], math.radians(100.0)))
+            wps = [Waypoint(np.zeros(3), hold_s=0.5), Waypoint(np.zeros(3), hold_s=WRIST_RUN_S, quaternion=turned)]
+        op = ScriptedOperator(np.zeros(3), wps, orientation=r, tremor_rms_m=opt.tremor_rms_m, seed=10 + i,
+                              events=[(0.0, "operator_present", True)], start_delay_s=t0 + 0.3)
+        masters.append(SimMaster(f"MTM{i}", op, hand_stiffness=opt.hand_stiffness, clock=clock))
+    pairs = [PairConfig(side, mst, i, scale=0.5, eta_f=350.0, eta_v=10.0, force_max=25.0)
+             for i, (side, mst) in enumerate(zip(("left", "right"), masters))]
+    b = Bridge(sc, slaves, pairs, TeleopParams(period_s=0.001))
+    b.recorder = Recorder(b, int(WRIST_RUN_S / 0.001) + 10)
+    Runner(b, LoopConfig(period_s=0.001), clock).run(WRIST_RUN_S)
+    return b, slaves
+
+
+def test_teleoperation_drives_a_wrist_joint_into_its_limit_and_it_stops_there():
+    b, slaves = _wrist_into_limit()
+    k, rec = b.kins[1], b.recorder
+    assert k.model.names[WRIST_YAW + 1] == "outer_wrist_yaw"
+    q = rec.q_meas[:rec.n, b.qp.cols[1]]
+    assert not [e for e in b.events if e.level in ("fault", "warning")] and b.state is TeleopState.FOLLOWING
+    margin = q[:, WRIST_YAW] - k.q_min[WRIST_YAW]             # from the encoders
+    assert margin[0] > 1.39                                    # it started 80 deg away ...
+    assert np.mean(margin[-100:]) < 2e-4                       # ... and was driven onto the limit
+    assert margin.min() >= -1e-5                               # never past it (one encoder quantum)
+    true = slaves[1].true_position[WRIST_YAW]
+    assert k.q_min[WRIST_YAW] - 1e-5 <= true < k.q_min[WRIST_YAW] + 2e-4
+    s = joint_limit_summary(b, rec.q_meas[:rec.n])
+    assert s["right/joint_limits"]["max_violation"] <= 1e-5 and s["right/joint_limits"]["min_margin"] < 2e-4
+    # the limit is what stops it: the operator still asks for about 20 deg more
+    r_d = rec.r_d[rec.n - 1, 1]
+    k.update(rec.q_cmd[rec.n - 1, b.qp.cols[1]])
+    assert Q.angle_between(r_d, k.r) > math.radians(15.0)
+
+
+def test_joint_limit_overshoot_shows_in_the_encoder_summary():
+    """The simulated servo's hard stops sit beyond the model limits (0.05 rad here), so a
+    controller that lets the wrist past its limit (joint-limit rows 0.2 rad too wide) shows a
+    violation in the encoder-based summary (with the stops at the model limits, as before, the
+    servo clipped there and the summary read 0 whatever the controller did)."""
+    opt = SimOptions()
+    b, slaves = _wrist_into_limit(controller_margin=-0.2, opt=opt)
+    k, rec = b.kins[1], b.recorder
+    s = joint_limit_summary(b, rec.q_meas[:rec.n])["right/joint_limits"]
+    assert abs(s["max_violation"] - opt.hard_stop_margin_rad) < 1e-3   # it went on to the hard stop
+    assert slaves[1].true_position[WRIST_YAW] >= k.q_min[WRIST_YAW] - opt.hard_stop_margin_rad - 1e-9
+
+
+def test_scenario_servos_have_hard_stops_beyond_the_model_limits():
+    opt = SimOptions(hard_stop_margin_rad=0.03, hard_stop_margin_m=0.002)
+    scn = dvrk_priority(opt=opt)
+    for k, slave in zip(scn.scene.kins, scn.slaves):
+        margin = np.where(np.array(k.joint_types) == "P", 0.002, 0.03)
+        assert np.allclose(slave.q_min, k.q_min - margin) and np.allclose(slave.q_max, k.q_max + margin)
+    lo, hi = hard_stops(scn.scene.kins[0], SimOptions(hard_stop_margin_rad=0.0, hard_stop_margin_m=0.0))
+    assert np.array_equal(lo, scn.scene.kins[0].q_min) and np.array_equal(hi, scn.scene.kins[0].q_max)
+    with pytest.raises(ValueError, match="hard-stop margins"):
+        hard_stops(scn.scene.kins[0], SimOptions(hard_stop_margin_rad=-0.01))
 
 
 def test_infant_peg_transfer_keeps_entry_spheres_and_cuboids():
