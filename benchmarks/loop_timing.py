@@ -20,8 +20,8 @@ def trivial_step(scheduler: Scheduler) -> Step:
     """A step that does nothing but lap each phase (the cost of the instrumentation itself)."""
     def step(k: int, now: float) -> None:
         lap = scheduler.stats.lap
-        for i in range(len(PHASES)):
-            lap(i)
+        for name in PHASES:
+            lap(name)
     return step
 
 

@@ -98,7 +98,7 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
     """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
     (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
     CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted."""
-    from drivers.mock import MockSlave, ScriptedMaster
+    from drivers import create
     from sim_backends.scenes import infant_scene
 
     from .clock import RealClock
@@ -114,13 +114,13 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
         sc = infant_scene()
         clock = RealClock()
         t0, r0 = sc.home_targets()
-        slaves = [MockSlave(k.name, k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
-        masters = [ScriptedMaster(f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
-                                  trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
-                                                                              0.01 * math.sin(0.5 * t)]), r)))
+        slaves = [create("slave", "mock", name=k.name, n_joints=k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
+        masters = [create("master", "mock", name=f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
+                          trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
+                                                                      0.01 * math.sin(0.5 * t)]), r)))
                    for i, r in enumerate(r0)]
-        pairs = [PairConfig(f"p{i}", m, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
-        bridge = Bridge(sc, slaves, pairs, TeleopParams(period_s=period_s))
+        pairs = [PairConfig(f"p{i}", m.name, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
+        bridge = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=period_s))
         runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
                                            simulated=False), clock)
         stats = runner.run(seconds)

@@ -19,8 +19,9 @@ MAX_ROWS = 600_000  # about 270 MB for two 7-DOF arms; longer runs are decimated
 
 
 class Recorder:
-    """Fixed-capacity arrays, one row per recorded cycle, allocated once. A run longer than
-    MAX_ROWS cycles records every ``every``-th cycle; when full, recording stops."""
+    """Fixed-capacity arrays, one row per recorded cycle, allocated once, filled from the
+    bridge's cycle records (``record``). A run longer than MAX_ROWS cycles records every
+    ``every``-th cycle; when full, recording stops."""
 
     def __init__(self, bridge, capacity: int):
         capacity = max(1, int(capacity))
@@ -45,7 +46,8 @@ class Recorder:
         self.qp_daqp = np.zeros(c, dtype=bool)
         self.cols = bridge.qp.cols
 
-    def record(self, b) -> None:
+    def record(self, rec) -> None:
+        """Copy one cycle record (``bridge.cycle.CycleRecord``) into the next row."""
         self._k += 1
         if self.every > 1 and (self._k - 1) % self.every:
             return
@@ -53,32 +55,26 @@ class Recorder:
         if i >= self.capacity:
             self.full = True
             return
-        self.t[i] = b.now
-        for r, s in enumerate(self.cols):
-            self.q_cmd[i, s] = b.q_cmd[r]
-            snap = b.slave_snaps[r]
-            if snap is not None and snap.position.shape == (s.stop - s.start,):
-                self.q_meas[i, s] = snap.position
-            self.t_d[i, r] = b.t_d[r]
-            self.r_d[i, r] = b.r_d[r]
-        for p, pr in enumerate(b.pairs):
-            self.state[i, p] = int(pr.state)
-            self.force[i, p] = pr.force
-            if pr.snap is not None:
-                self.master_pos[i, p] = pr.snap.position
-        res = b.last_result
-        if res is not None:
-            self.step_us[i] = res.step_time_us
-            self.qp_ok[i] = res.ok
-            self.qp_daqp[i] = res.solver == "daqp"
+        self.t[i] = rec.t
+        self.q_cmd[i] = rec.q_cmd
+        self.q_meas[i] = rec.q_meas
+        self.t_d[i] = rec.t_d
+        self.r_d[i] = rec.r_d
+        self.state[i] = rec.state
+        self.force[i] = rec.force
+        self.master_pos[i] = rec.master_pos
+        self.step_us[i] = rec.qp_step_us
+        self.qp_ok[i] = rec.qp_ok
+        self.qp_daqp[i] = rec.qp_solver == "daqp"
         self.n = i + 1
 
     # ------------------------------------------------------------------ after the run
     def encoder_metrics(self, bridge, every: int = 1) -> dict:
         """Tip positions and constraint distances (m) from the measured joints, every ``every``
-        recorded cycles. Uses the bridge's kinematics (call after the loop has stopped)."""
+        recorded cycles, on copies of the bridge's kinematics (call after the loop has stopped:
+        the constraints' own slack buffers are reused)."""
         idx = np.arange(0, self.n, max(1, every))
-        kins, qp = bridge.kins, bridge.qp
+        kins, qp = [k.clone() for k in bridge.kins], bridge.qp  # own pinocchio Data, not the loop's
         tips = np.full((len(idx), len(kins), 3), np.nan)
         dist = np.full((len(idx), qp.m), np.nan)
         blocks = [(c, int(qp.row0[i]), np.zeros((c.rows, qp.n)), np.zeros(c.rows), np.zeros(c.rows))

@@ -15,6 +15,8 @@ from .scheduler import Scheduler
 from .teleop import Bridge
 
 log = logging.getLogger("teleop_bridge")
+# Simulated runs start their clock here, not at 0: a stamp of 0 means "no valid data" (CRTK).
+SIM_START_S = 1.0
 
 
 @dataclass
@@ -26,13 +28,15 @@ class LoopConfig:
 
 
 class Runner:
-    """Owns the scheduler for one bridge. ``actions`` are (time, callable(bridge)) pairs run at
-    the first cycle at or after their time (operator commands in scripts and tests)."""
+    """Owns the loop of one bridge and times it (ros2_control's controller manager): the
+    scheduler calls, each cycle, ``bridge.read``, ``update``, ``write`` and ``publish``, each
+    timed as a named phase (``scheduler.PHASES``). ``actions`` are (time, callable(bridge)) pairs
+    run at the first cycle at or after their time (operator commands in scripts and tests)."""
 
     def __init__(self, bridge: Bridge, loop: LoopConfig, clock=None):
         self.bridge = bridge
         self.loop = loop
-        self.clock = clock or (SimClock(start=1.0) if loop.simulated else RealClock())
+        self.clock = clock or (SimClock(start=SIM_START_S) if loop.simulated else RealClock())
         self.scheduler = Scheduler(self.clock, loop.period_s, loop.overrun_fault_count,
                                    stats_capacity=200_000)
         self.scheduler.on_overrun_storm = bridge.on_overrun_storm
@@ -50,6 +54,9 @@ class Runner:
 
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
             progress_every_s: float = 0.5, enable: bool = True, should_stop=None):
+        """Start the devices, enable (unless ``enable`` is False), loop for ``duration`` s (or
+        until ``should_stop()``), then restore the real-time settings and shut down. Returns the
+        loop's ``CycleStats``; ``progress(elapsed, duration)`` is called every ``progress_every_s``."""
         b = self.bridge
         b.startup()
         if enable:
@@ -65,8 +72,16 @@ class Runner:
             while pending and pending[0][0] <= el:
                 _, fn = pending.pop(0)
                 fn(b)
-            b.lap = stats_ref.stats.lap
-            b.step(k, now)
+            # read(); update(); write(); publish(): the runner times each phase by name
+            lap = stats_ref.stats.lap
+            b.read(k, now)
+            lap("read")
+            b.update()
+            lap("control")
+            b.write()
+            lap("write")
+            b.publish()
+            lap("publish")
             if progress is not None and el >= next_progress[0]:
                 next_progress[0] += progress_every_s
                 progress(el, duration)

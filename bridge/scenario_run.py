@@ -10,7 +10,7 @@ from sim_backends import scenarios as S
 
 from .clock import RealClock, SimClock
 from .recorder import Recorder, constraint_summary, joint_limit_summary, summarize_series
-from .runtime import LoopConfig, Runner
+from .runtime import SIM_START_S, LoopConfig, Runner
 from .teleop import Bridge, PairConfig, TeleopParams, TeleopState
 
 
@@ -29,7 +29,7 @@ def run_scenario(name: str, beta: float | None = None, duration: float | None = 
     """Build scenario ``name``, run it on the simulated (or real) clock, summarise from encoders."""
     loop = loop or LoopConfig()
     loop.simulated = not realtime
-    clock = RealClock() if realtime else SimClock(start=1.0)
+    clock = RealClock() if realtime else SimClock(start=SIM_START_S)
     kw = dict(opt=sim or S.SimOptions(), period_s=loop.period_s, clock=clock, t0=clock.now() + 0.05)
     if beta is not None:
         kw["beta"] = beta
@@ -39,7 +39,8 @@ def run_scenario(name: str, beta: float | None = None, duration: float | None = 
     if duration is None:
         duration = scn.duration_s
     params = TeleopParams(period_s=loop.period_s, **(teleop or {}))
-    bridge = Bridge(scn.scene, scn.slaves, [PairConfig(**p) for p in scn.pairs], params, on_event=on_event)
+    bridge = Bridge(scn.scene, scn.slaves, scn.masters, [PairConfig(**p) for p in scn.pairs], params,
+                    on_event=on_event)
     bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
     runner = Runner(bridge, loop, clock)
     # the scripts start at t0; start the loop there too so operator time and run time agree

@@ -61,6 +61,7 @@ class CycleStats:
         self._deadline = _filled(capacity, np.float64, 0.0)
         self._lateness = _filled(capacity, np.int64, 0)            # ns
         self._phase = _filled((len(PHASES), capacity), np.int64, -1)  # ns, phase-major
+        self._phase_row = {name: i for i, name in enumerate(PHASES)}
         self._total = _filled(capacity, np.int64, 0)                # ns
         self._idx = 0
         self._t_begin = 0
@@ -82,10 +83,11 @@ class CycleStats:
         self._phase[:, i] = -1
         self._t_begin = self._t_last = self._timer()
 
-    def lap(self, phase_index: int) -> None:
-        """Record the time since the previous lap (or ``begin``) as phase ``PHASES[phase_index]``."""
+    def lap(self, phase: str) -> None:
+        """Record the time since the previous lap (or ``begin``) as phase ``phase`` (a name in
+        ``PHASES``)."""
         t = self._timer()
-        self._phase[phase_index, self._idx] = t - self._t_last
+        self._phase[self._phase_row[phase], self._idx] = t - self._t_last
         self._t_last = t
 
     def end(self) -> None:
@@ -165,7 +167,7 @@ class Scheduler:
     ``on_overrun_storm(count)`` is called once when ``overrun_fault_count`` overruns happen in a
     row (again only after an on-time cycle ends the storm); the bridge turns it into a FAULT.
     ``overrun_fault_count`` of 0 or None disables it. The step may time its phases with
-    ``scheduler.stats.lap(i)``.
+    ``scheduler.stats.lap(name)``.
     """
 
     def __init__(self, clock: Clock, period_s: float = 0.001, overrun_fault_count: int | None = 10,

@@ -296,21 +296,8 @@ class PointLine(Constraint):
         g6[5] = c * (u0 * w1 - u1 * w0)
         v0_, v1_, v2_ = self.point.velocity.tolist()
         zeta = 2.0 * (w0 * v0_ + w1 * v1_ + w2 * v2_)
-        ds = self.d_safe
-        scale = 2.0 * max(d, ds, ROW_SCALE_FLOOR)
-        sign = -1.0 / scale if self.zone == RESTRICTED else 1.0 / scale
-        g6 *= sign
         W[0, self.cols[self.line.robot]] = g6 @ k.J6_shaft
-        h_safe = ds * ds
-        zeta_safe = zeta - self.d_safe_rate_h(h_safe)
-        self._scale[0] = scale
-        if self.zone == RESTRICTED:
-            w[0] = (self.eta_d * (D - h_safe) + zeta_safe) / scale
-            self._slack[0] = D - h_safe
-        else:
-            w[0] = (self.eta_d * (h_safe - D) - zeta_safe) / scale
-            self._slack[0] = h_safe - D
-
+        self._scalar_row(D, self.d_safe * self.d_safe, zeta, 2.0 * max(d, self.d_safe, ROW_SCALE_FLOOR), W, w)
 
     def evaluate(self, kins, W, w, dist):
         if self._entry_sphere:

@@ -16,6 +16,8 @@ u with gradient g_u gives ``[0, u x g_u] @ J6`` (because du/dt = omega x u).
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pinocchio as pin
 
@@ -75,6 +77,14 @@ class RobotKinematics:
         self.shaft_p = np.zeros(3)
         self.shaft_u = np.array([0.0, 0.0, 1.0])
         self.update(np.clip(np.zeros(self.n), self.q_min, self.q_max))
+
+    def clone(self) -> "RobotKinematics":
+        """The same robot (shared immutable model) with its own ``Data`` and state, for work off
+        the loop (the loop's ``Data`` is never shared)."""
+        k = copy.copy(self)
+        k.data = self.model.createData()
+        k.q = self.q.copy()
+        return k
 
     @property
     def J_t(self) -> np.ndarray:

@@ -9,7 +9,7 @@ error r~ (``quaternion.switching_error``) and its Jacobian J_r~ = haminus4(r_d) 
 Because haminus4(r_d) and C4 are orthogonal, J_r~^T J_r~ = J_r^T J_r = J_w^T J_w / 4, which the
 assembly uses; tests check it against the explicit form.
 
-Performance (see DESIGN.md habits): the sparsity patterns of P (block diagonal, dense blocks) and
+Performance: the sparsity patterns of P (block diagonal, dense blocks) and
 A = [W; I] (each row dense over the robots it involves) are fixed at setup; each cycle only
 numeric arrays are written in place and passed to ``OSQP.update`` in pattern order.
 
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import daqp
@@ -41,6 +41,9 @@ OSQP_INFTY = 1e30
 # Bound on |d2 g / dq2| for every row here (g in m or m^2, q in rad or m): about 10x the largest
 # curvature of a tip or shaft distance of these arms. Caps the drift compensation (see below).
 DRIFT_CURVATURE_BOUND = 10.0
+# A joint displacement between two steps longer than this many periods at full joint speed is a
+# jump (a re-enable that re-captured the setpoint), not a step: no drift compensation across it.
+JUMP_PERIODS = 1.5
 _STATUS_NAMES = {-1: "fallback_failed", _S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
                  _S.OSQP_DUAL_INFEASIBLE: "unbounded", _S.OSQP_DUAL_INFEASIBLE_INACCURATE: "unbounded",
                  _S.OSQP_MAX_ITER_REACHED: "max_iterations", _S.OSQP_TIME_LIMIT_REACHED: "time_limit",
@@ -81,9 +84,10 @@ def validate_beta(beta: float) -> float:
     return float(beta)
 
 
-@dataclass
+@dataclass(frozen=True)
 class QPConfig:
-    """Problem (6) parameters (Table II names) and solver settings."""
+    """Problem (6) parameters (Table II names) and solver settings. Immutable: a built QP keeps
+    the configuration it was built with (use ``dataclasses.replace`` for a variant)."""
 
     alpha: float = 0.99
     beta: float = 0.5                       # two robots: weights (beta, 1-beta), beta in (0, 1)
@@ -152,23 +156,28 @@ class QPResult:
 class TeleopQP:
     """Problem (6) over ``kins`` (a list of RobotKinematics) with VFI constraints and joint limits."""
 
-    def __init__(self, kins: Sequence, constraints: Sequence[Constraint | JointLimits], config: QPConfig):
+    def __init__(self, kins: Sequence, constraints: Sequence[Constraint | JointLimits], config: QPConfig,
+                 dt: float | None = None):
+        """``dt`` (s): the control period, overriding ``config.dt`` (the loop passes its own)."""
+        if dt is not None:
+            config = replace(config, dt=float(dt))
         config.validate(len(kins))
         self.kins = list(kins)
         self.config = config
         self.N = len(self.kins)
+        self._objective_setup()
+        self._row_layout(constraints)
+        self._bounds_setup()
+        self._sparsity_and_solver()
+
+    def _objective_setup(self) -> None:
+        """Set-up 1: columns per robot, robot weights, Lambda^2 and the J6 row weights."""
+        config = self.config
         sizes = [k.n for k in self.kins]
         self.col0 = np.cumsum([0] + sizes)
         self.cols = [slice(int(self.col0[i]), int(self.col0[i + 1])) for i in range(self.N)]
         self.n = int(self.col0[-1])
         self.weights = config.robot_weights(self.N)
-        self.joint_limits = [c for c in constraints if isinstance(c, JointLimits)]
-        self.constraints = [c for c in constraints if not isinstance(c, JointLimits)]
-        m_rows = np.cumsum([0] + [c.rows for c in self.constraints])
-        self._slack = np.zeros(int(m_rows[-1]))
-        self._scale = np.ones(int(m_rows[-1]))
-        for i, c in enumerate(self.constraints):
-            c.bind(self.cols, self._slack[m_rows[i]:m_rows[i + 1]], self._scale[m_rows[i]:m_rows[i + 1]])
         lam = config.lambdas or [[0.0] * s for s in sizes]
         if len(lam) != self.N or any(len(l) != s for l, s in zip(lam, sizes)):
             raise ValueError("lambdas must give one value per joint of each robot")
@@ -177,8 +186,22 @@ class TeleopQP:
         # J6 rows [J_t; J_w] weights: alpha J_t^T J_t + (1 - alpha) J_r~^T J_r~ = J6^T diag(row_w) J6
         self._row_w_col = np.array([a, a, a] + [(1.0 - a) / 4.0] * 3)[:, None]
         self._wlam2 = [w * l2 for w, l2 in zip(self.weights, self.lam2)]
+        self.f = np.zeros(self.n)
+        self._v6 = np.zeros(6)
+        self._Pblocks: list = [None] * self.N
+        self._P_dense = np.zeros((self.n, self.n))
 
-        # Constraint row layout.
+    def _row_layout(self, constraints) -> None:
+        """Set-up 2: the VFI rows (each constraint bound to its slice of W, w, slack and scale)
+        and the drift-compensation state."""
+        config = self.config
+        self.joint_limits = [c for c in constraints if isinstance(c, JointLimits)]
+        self.constraints = [c for c in constraints if not isinstance(c, JointLimits)]
+        m_rows = np.cumsum([0] + [c.rows for c in self.constraints])
+        self._slack = np.zeros(int(m_rows[-1]))
+        self._scale = np.ones(int(m_rows[-1]))
+        for i, c in enumerate(self.constraints):
+            c.bind(self.cols, self._slack[m_rows[i]:m_rows[i + 1]], self._scale[m_rows[i]:m_rows[i + 1]])
         self.m = sum(c.rows for c in self.constraints)
         self.row0 = np.cumsum([0] + [c.rows for c in self.constraints])
         self.names: list[str] = [nm for c in self.constraints for nm in c.names]
@@ -201,12 +224,16 @@ class TeleopQP:
         self.dist = np.zeros(self.m)
         self._Wviews = [(c, self.W[self.row0[i]:self.row0[i + 1]], self.w[self.row0[i]:self.row0[i + 1]],
                          self.dist[self.row0[i]:self.row0[i + 1]]) for i, c in enumerate(self.constraints)]
+
+    def _bounds_setup(self) -> None:
+        """Set-up 3: velocity limits and the joint limits as variable bounds over all joints."""
+        config = self.config
         self.lb = np.zeros(self.n)
         self.ub = np.zeros(self.n)
         self.v_max = np.concatenate([k.v_max for k in self.kins])
         self._neg_v_max = -self.v_max
-        # a joint step longer than 1.5 periods at full speed is a jump (re-enable), not a step
-        self._dq_jump2 = float((1.5 * config.dt) ** 2 * (self.v_max @ self.v_max))
+        # a joint step longer than JUMP_PERIODS periods at full speed is a jump (re-enable), not a step
+        self._dq_jump2 = float((JUMP_PERIODS * config.dt) ** 2 * (self.v_max @ self.v_max))
         # Joint limits as bound vectors over all joints (no limits: the velocity bound alone).
         self._qall = np.zeros(self.n)
         self._jl_min = np.full(self.n, -1e9)
@@ -218,7 +245,10 @@ class TeleopQP:
             self._jl_max[s] = k.q_max - jl.margin
             self._jl_eta[s] = jl.eta_d
 
-        # Fixed sparsity patterns.
+    def _sparsity_and_solver(self) -> None:
+        """Set-up 4: the fixed sparsity patterns of P and A = [W; I], the index maps that write
+        this cycle's numbers in OSQP's data order, and the OSQP solver."""
+        config = self.config
         Pmask = np.zeros((self.n, self.n), dtype=bool)
         for s in self.cols:
             Pmask[s, s] = True
@@ -247,8 +277,6 @@ class TeleopQP:
         self._aidx_w = rows_a[self._ax_w] * self.n + cols_a[self._ax_w]
         self.l = np.full(self.m + self.n, -OSQP_INFTY)
         self.u = np.full(self.m + self.n, OSQP_INFTY)
-        self.f = np.zeros(self.n)
-        self._v6 = np.zeros(6)
         self.solver = osqp.OSQP()
         self.solver.setup(Pcsc, self.f, Acsc, self.l, self.u, verbose=False, polishing=False,
                           eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
@@ -262,8 +290,6 @@ class TeleopQP:
         self.zero = np.zeros(self.n)
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
-        self._Pblocks: list = [None] * self.N
-        self._P_dense = np.zeros((self.n, self.n))
 
     @property
     def rows_total(self) -> int:
@@ -284,11 +310,43 @@ class TeleopQP:
                         rotation_error=re if re is not None else np.full(self.N, np.nan))
 
     def step(self, qs: Sequence[np.ndarray], t_d: Sequence[np.ndarray], r_d: Sequence[np.ndarray]) -> QPResult:
-        """One control step at joint positions ``qs`` towards tip targets (t_d, r_d) per robot."""
+        """One control step at joint positions ``qs`` towards tip targets (t_d, r_d) per robot:
+        assemble, solve (with the DAQP fallback), certify. Never raises; a failure is a result
+        with ``ok`` False and qdot = 0."""
         t0 = time.perf_counter()
-        cfg = self.config
         te = np.empty(self.N)
         re = np.empty(self.N)
+        self._assemble_objective(qs, t_d, r_d, te, re)
+        Ax = self._assemble_constraints()
+        # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
+        # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
+        if not math.isfinite(float(self.f.sum() + Ax.sum() + self.u.sum())):
+            bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
+            return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
+        x, status, iters, solve_us, solver, accepted = self._solve_with_fallback()
+        if not accepted or not math.isfinite(float(x.sum())):
+            name = _STATUS_NAMES.get(status, "solver_error")
+            if accepted:
+                name = "non_finite_output"
+            r = self._fail(name, t0, te, re)
+            r.iterations, r.solve_time_us = iters, solve_us
+            if status in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE, _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+                          _S.OSQP_DUAL_INFEASIBLE_INACCURATE) or not math.isfinite(float(x.sum())):
+                # after an infeasibility certificate the iterates diverge: start clean next time
+                self.solver.warm_start(x=self.zero, y=np.zeros(self.m + self.n))
+            return r
+        x, viol, scaled = self._certified(x)
+        # An inaccurate solution is used only once certified feasible (it is then safe, just not
+        # quite optimal); anything still violating a hard constraint is refused.
+        ok = viol <= self.config.tolerance
+        label = ("solved" if status == _S.OSQP_SOLVED else "solved_inaccurate") if ok else "violation"
+        self.last_x = x
+        return QPResult(ok, label, x if ok else self.zero.copy(), iters, solve_us,
+                        (time.perf_counter() - t0) * 1e6, viol, scaled, te, re, solver)
+
+    def _assemble_objective(self, qs, t_d, r_d, te: np.ndarray, re: np.ndarray) -> None:
+        """Kinematics of every robot, P (in OSQP's data order) and f; tracking errors into te, re."""
+        cfg = self.config
         f, v6, Px = self.f, self._v6, self._Px
         c_t = cfg.alpha * cfg.eta
         c_r = (1.0 - cfg.alpha) * cfg.eta
@@ -311,6 +369,11 @@ class TeleopQP:
             np.dot(v6, J6, out=f[self.cols[i]])
             te[i] = math.sqrt(float(e_t @ e_t))
             re[i] = angle
+
+    def _assemble_constraints(self) -> np.ndarray:
+        """Every VFI row (W, w), the drift compensation, the joint-limit and velocity bounds, the
+        tightened l, u and A's data; returns the W part of A's data (for the finiteness check)."""
+        cfg = self.config
         W, w = self.W, self.w
         W.fill(0.0)
         for c, Wc, wc, dc in self._Wviews:
@@ -346,11 +409,12 @@ class TeleopQP:
             mid = 0.5 * (lb + ub)
             np.maximum(ub_t, mid, out=ub_t)
             np.minimum(lb_t, mid, out=lb_t)
-        # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
-        # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
-        if not math.isfinite(float(f.sum() + Ax.sum() + u.sum())):
-            bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
-            return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
+        return Ax
+
+    def _solve_with_fallback(self):
+        """OSQP, or DAQP when ADMM stalls (and for a streak of cycles after that).
+        Returns (x, status, iterations, solve us, solver name, accepted)."""
+        cfg = self.config
         in_streak = self._daqp_streak > 0 and cfg.fallback
         if in_streak:
             # OSQP stalled moments ago: this contact-rich stretch goes to DAQP directly for a few
@@ -379,31 +443,18 @@ class TeleopQP:
             # OSQP's own iterates stay as they are: close to the solution, they warm start the
             # next cycle better than anything reset (zeroed duals make the next solve cold).
         if status == _S.OSQP_SOLVED_INACCURATE:
-            accepted = True  # used only if certified feasible below, and labelled as such
-        if not accepted or not math.isfinite(float(x.sum())):
-            name = _STATUS_NAMES.get(status, "solver_error")
-            if accepted:
-                name = "non_finite_output"
-            r = self._fail(name, t0, te, re)
-            r.iterations, r.solve_time_us = iters, solve_us
-            if status in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE, _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
-                          _S.OSQP_DUAL_INFEASIBLE_INACCURATE) or not math.isfinite(float(x.sum())):
-                # after an infeasibility certificate the iterates diverge: start clean next time
-                self.solver.warm_start(x=self.zero, y=np.zeros(m + self.n))
-            return r
+            accepted = True  # used only if certified feasible (see step), and labelled as such
+        return x, status, iters, solve_us, solver, accepted
+
+    def _certified(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """Scale x back towards zero if a row still exceeds w: (x, its violation, the scale)."""
         scaled = 1.0
         viol = self._violation(x)
-        if viol > cfg.tolerance:
+        if viol > self.config.tolerance:
             scaled = self._certify(x)
             x = x * scaled
             viol = self._violation(x)
-        # An inaccurate solution is used only once certified feasible (it is then safe, just not
-        # quite optimal); anything still violating a hard constraint is refused.
-        ok = viol <= cfg.tolerance
-        label = ("solved" if status == _S.OSQP_SOLVED else "solved_inaccurate") if ok else "violation"
-        self.last_x = x
-        return QPResult(ok, label, x if ok else self.zero.copy(), iters, solve_us,
-                        (time.perf_counter() - t0) * 1e6, viol, scaled, te, re, solver)
+        return x, viol, scaled
 
     def _dense_P(self) -> np.ndarray:
         """Block-diagonal P from this step's blocks (w_i (J6^T diag(row_w) J6 + Lambda^2))."""

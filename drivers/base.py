@@ -4,21 +4,31 @@ Modelled on ros2_control hardware components: a lifecycle (configure, activate, 
 shutdown) and a non-blocking read/write pair that the bridge's loop polls once per cycle.
 
 Rules every driver keeps:
+- A driver implements ``on_read``, ``on_write`` and ``on_request_state`` (and the lifecycle
+  hooks); the public ``read``/``write``/``request_state`` of the base class call them and turn any
+  exception into ``None`` / ``False`` / a failed status with ``io_error`` saying what was raised.
 - ``read(now)`` never blocks: it returns the latest snapshot the driver holds (possibly the same
   one as last cycle). Freshness is judged by the bridge from ``snapshot.stamp``.
 - ``write(now, command)`` never blocks: it hands the command to the device (or queues it).
-- Errors never raise into the loop: they show up as ``status`` (``DeviceStatus``) and as the
-  snapshot's ``state`` (``OperatingState.FAULT``).
+- Errors never raise into the loop: they show up as ``status`` (``DeviceStatus``), as the
+  snapshot's ``state`` (``OperatingState.FAULT``), or as a failed read or write.
 - Units are SI: metres, radians, seconds, newtons. Times are seconds on the bridge clock.
 - ``stamp == 0.0`` means "no valid data yet" (the CRTK convention for invalid data).
 """
 from __future__ import annotations
 
 import enum
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
+
+
+def all_finite(*arrays: np.ndarray) -> bool:
+    """All entries of every array finite (a NaN or inf anywhere makes the sum non-finite): the
+    check every snapshot and command value passes before it is used."""
+    return all(math.isfinite(float(np.asarray(a).sum())) for a in arrays)
 
 
 class Lifecycle(enum.Enum):
@@ -93,7 +103,8 @@ class MasterCommand:
 
 
 class Device(ABC):
-    """Lifecycle shared by all devices. Subclasses implement the ``on_*`` hooks."""
+    """Lifecycle and checked I/O shared by all devices (python-can's split: the public methods
+    here do the checking, a driver implements only the ``on_*`` hooks)."""
 
     kind: str = "device"
 
@@ -101,6 +112,7 @@ class Device(ABC):
         self.name = name
         self.lifecycle = Lifecycle.UNCONFIGURED
         self.status = DeviceStatus()
+        self.io_error = ""          # what the last failed read, write or state request raised
 
     # Lifecycle transitions: each returns a DeviceStatus and never raises.
     def configure(self) -> DeviceStatus:
@@ -137,29 +149,67 @@ class Device(ABC):
     def on_shutdown(self) -> None:
         pass
 
-    def request_state(self, command: str) -> None:
-        """Non-blocking CRTK ``state_command``: 'enable', 'disable', 'home', 'pause', 'resume'."""
+    # Checked I/O: never raises into the loop.
+    def read(self, now: float):
+        """The latest snapshot (never blocks). ``None`` if the driver raised (``io_error`` says what)."""
+        try:
+            return self.on_read(now)
+        except Exception as exc:
+            self.io_error = f"read raised {type(exc).__name__}: {exc}"
+            return None
+
+    def write(self, now: float, command) -> bool:
+        """Hand ``command`` to the device (never blocks). False if the driver raised (``io_error``)."""
+        try:
+            self.on_write(now, command)
+            return True
+        except Exception as exc:
+            self.io_error = f"write raised {type(exc).__name__}: {exc}"
+            return False
+
+    def request_state(self, command: str) -> DeviceStatus:
+        """Non-blocking CRTK ``state_command``: 'enable', 'disable', 'home', 'pause', 'resume'.
+        A driver that raises gives a failed status (and ``io_error``)."""
+        try:
+            self.on_request_state(command)
+        except Exception as exc:
+            self.io_error = f"{command} request raised {type(exc).__name__}: {exc}"
+            return DeviceStatus(False, self.io_error)
+        return DeviceStatus()
+
+    @abstractmethod
+    def on_read(self, now: float): ...
+
+    @abstractmethod
+    def on_write(self, now: float, command) -> None: ...
+
+    def on_request_state(self, command: str) -> None:
+        """Driver hook for ``request_state`` (default: nothing to do)."""
 
 
 class SlaveDevice(Device):
+    """A slave robot: ``read`` gives a ``SlaveSnapshot``, ``write`` takes a ``SlaveCommand``."""
+
     kind = "slave"
     n_joints: int
 
-    @abstractmethod
-    def read(self, now: float) -> SlaveSnapshot: ...
+    def read(self, now: float) -> SlaveSnapshot | None:
+        return super().read(now)
 
-    @abstractmethod
-    def write(self, now: float, command: SlaveCommand) -> None: ...
+    def write(self, now: float, command: SlaveCommand) -> bool:
+        return super().write(now, command)
 
 
 class MasterDevice(Device):
+    """A master (haptic) device: ``read`` gives a ``MasterSnapshot``, ``write`` takes a ``MasterCommand``."""
+
     kind = "master"
 
-    @abstractmethod
-    def read(self, now: float) -> MasterSnapshot: ...
+    def read(self, now: float) -> MasterSnapshot | None:
+        return super().read(now)
 
-    @abstractmethod
-    def write(self, now: float, command: MasterCommand) -> None: ...
+    def write(self, now: float, command: MasterCommand) -> bool:
+        return super().write(now, command)
 
 
 # Driver registry: drivers are chosen by name in configuration (driver = "mock" | "sim" | ...).

@@ -37,6 +37,7 @@ from drivers.base import (
     SlaveCommand,
     SlaveDevice,
     SlaveSnapshot,
+    all_finite,
     register,
 )
 
@@ -207,7 +208,7 @@ class _EmulatedStateMachine(FaultInjector):
         self._requests: list[str] = []
         self._t_serviced: float | None = None
 
-    def request_state(self, command: str) -> None:
+    def on_request_state(self, command: str) -> None:
         """Queue a CRTK state command; applied at the next read/write (non-blocking)."""
         self._requests.append(str(command))
 
@@ -268,10 +269,6 @@ class _EmulatedStateMachine(FaultInjector):
         pass
 
 
-def _all_finite(*arrays: np.ndarray) -> bool:
-    # a NaN or inf anywhere makes the sum non-finite (one reduction per array, no temporaries)
-    return all(math.isfinite(float(np.sum(a))) for a in arrays)
-
 
 class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
     """Base of emulated slaves: states, heartbeat watchdog, command checks and history.
@@ -305,7 +302,7 @@ class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
         self._heartbeat_time = 0.0
         self._init_state()
 
-    def read(self, now: float) -> SlaveSnapshot:
+    def on_read(self, now: float) -> SlaveSnapshot:
         """Latest joint state (stamp ``now``); never blocks, never raises."""
         if self.lifecycle not in _READABLE:
             return self._invalid_snapshot()
@@ -314,7 +311,7 @@ class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
         self._service(now)
         return self._deliver(now)
 
-    def write(self, now: float, command: SlaveCommand) -> None:
+    def on_write(self, now: float, command: SlaveCommand) -> None:
         """Take a ``servo_jp`` setpoint (applied only while ENABLED and if valid)."""
         if self.lifecycle is not Lifecycle.ACTIVE:
             return
@@ -332,7 +329,7 @@ class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
         if cmd.position.shape != shape or cmd.velocity.shape != shape:
             self._reject(now, f"shape {cmd.position.shape}/{cmd.velocity.shape}, expected {shape}")
             return
-        if not _all_finite(cmd.position, cmd.velocity):
+        if not all_finite(cmd.position, cmd.velocity):
             self._reject(now, "non-finite values")
             return
         if cmd.heartbeat != self._last_heartbeat:
@@ -395,7 +392,7 @@ class MockSlave(EmulatedSlave):
                  history_len: int = DEFAULT_HISTORY_LEN) -> None:
         super().__init__(name, n_joints, clock, watchdog_s, history_len)
         q = np.zeros(self.n_joints) if q0 is None else np.array(q0, dtype=float).reshape(-1)
-        if q.shape != (self.n_joints,) or not _all_finite(q):
+        if q.shape != (self.n_joints,) or not all_finite(q):
             raise ValueError(f"q0 must be {self.n_joints} finite values, got {q0!r}")
         self._q = q
         self._qd = np.zeros(self.n_joints)
@@ -482,14 +479,14 @@ class EmulatedMaster(_EmulatedStateMachine, MasterDevice):
         """Torque (3,) N m, same rules as ``applied_force``."""
         return self._torque.copy() if self.state is OperatingState.ENABLED else np.zeros(3)
 
-    def read(self, now: float) -> MasterSnapshot:
+    def on_read(self, now: float) -> MasterSnapshot:
         """Latest pose and buttons (stamp ``now``); never blocks, never raises."""
         if self.lifecycle not in _READABLE:
             return self._invalid_snapshot()
         self._service(now)
         return self._deliver(now)
 
-    def write(self, now: float, command: MasterCommand) -> None:
+    def on_write(self, now: float, command: MasterCommand) -> None:
         """Take a wrench command (force N, torque N m); applied while ENABLED."""
         if self.lifecycle is not Lifecycle.ACTIVE:
             return
@@ -502,7 +499,7 @@ class EmulatedMaster(_EmulatedStateMachine, MasterDevice):
             return
         self.commands.append((now, cmd))
         self.last_command = cmd
-        if cmd.force.shape != (3,) or cmd.torque.shape != (3,) or not _all_finite(cmd.force, cmd.torque):
+        if cmd.force.shape != (3,) or cmd.torque.shape != (3,) or not all_finite(cmd.force, cmd.torque):
             self._reject(now, "non-finite or mis-shaped wrench")
             return
         if self.state is OperatingState.ENABLED:

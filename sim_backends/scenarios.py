@@ -21,23 +21,22 @@ exactly when nothing is in the way.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from controllers import quaternion as Q
 from controllers.qp import validate_beta
-from drivers.mock import MockSlave, ScriptedMaster
+from drivers.base import create
 from sim_backends import scenes
-from sim_backends.operator import ScriptedOperator, SimMaster, Waypoint
-from sim_backends.servo import SimSlave
+from sim_backends.operator import ScriptedOperator, Waypoint
 
 SCENARIOS = ("dvrk-priority", "infant-peg-transfer")
 
 
 @dataclass
 class SimOptions:
-    """Simulated hardware (REFERENCE defaults: 30 Hz critically damped servo, one cycle of delay,
+    """Simulated hardware (defaults: a 30 Hz critically damped servo, one cycle of delay,
     1e-5 rad / 1e-6 m encoder quantization)."""
 
     servo_bandwidth_hz: float = 30.0
@@ -57,12 +56,13 @@ class SimOptions:
 
 @dataclass
 class Scenario:
-    """Everything the bridge needs to run a scenario; ``pairs`` are plain specs (name, master,
-    robot, scale, R_registration, eta_f, eta_v, force_max) the bridge turns into its PairConfig."""
+    """Everything the bridge needs to run a scenario; ``pairs`` are plain specs (name, master
+    device name, robot, scale, R_registration, eta_f, eta_v, force_max) for ``PairConfig``."""
 
     name: str
     scene: scenes.Scene
     slaves: list
+    masters: list
     pairs: list[dict]
     duration_s: float
     operators: dict = field(default_factory=dict)
@@ -89,32 +89,30 @@ def hard_stops(kin, opt: SimOptions) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _slaves(scene, opt: SimOptions, period_s: float, clock=None) -> list:
+    """One slave device per robot, built through the driver registry."""
     out = []
     for k, q in zip(scene.kins, scene.q0):
         if opt.driver == "mock":
-            out.append(MockSlave(k.name, k.n, q0=q, clock=clock))
+            out.append(create("slave", "mock", name=k.name, n_joints=k.n, q0=q, clock=clock))
         elif opt.driver == "sim":
             stop_min, stop_max = hard_stops(k, opt)
-            out.append(SimSlave(k.name, k.joint_types, q, bandwidth_hz=opt.servo_bandwidth_hz,
-                                delay_cycles=opt.delay_cycles, period_s=period_s,
-                                quantization_rad=opt.quantization_rad, quantization_m=opt.quantization_m,
-                                clock=clock, velocity_feedforward=opt.velocity_feedforward,
-                                q_min=stop_min, q_max=stop_max))
+            out.append(create("slave", "sim", name=k.name, joint_types=k.joint_types, q0=q,
+                              bandwidth_hz=opt.servo_bandwidth_hz, delay_cycles=opt.delay_cycles,
+                              period_s=period_s, quantization_rad=opt.quantization_rad,
+                              quantization_m=opt.quantization_m, clock=clock,
+                              velocity_feedforward=opt.velocity_feedforward, q_min=stop_min, q_max=stop_max))
         else:
             raise ValueError(f"simulated scenarios run on driver 'sim' or 'mock', not {opt.driver!r}")
     return out
 
 
 def _master(name: str, op: ScriptedOperator, opt: SimOptions, t0: float, clock=None):
-    """A simulated master whose script starts at clock time ``t0``."""
+    """A simulated master whose script starts at clock time ``t0``, built through the registry."""
     if opt.driver == "mock":
-        return ScriptedMaster(name, trajectory=lambda t: op.hand(t - t0),
-                              events=[(t0 + te, f, v) for te, f, v in op_events(op)], clock=clock)
-    return SimMaster(name, _Shifted(op, t0), hand_stiffness=opt.hand_stiffness, clock=clock)
-
-
-def op_events(op: ScriptedOperator):
-    return getattr(op, "_events_list", [])
+        return create("master", "mock", name=name, trajectory=lambda t: op.hand(t - t0),
+                      events=[(t0 + te, f, v) for te, f, v in op.events], clock=clock)
+    return create("master", "sim", name=name, operator=_Shifted(op, t0), hand_stiffness=opt.hand_stiffness,
+                  clock=clock)
 
 
 class _Shifted:
@@ -131,10 +129,8 @@ class _Shifted:
 
 
 def _operator(start, waypoints, quat, opt: SimOptions, seed: int, events, v=0.05, a=0.3, j=3.0, delay=0.3):
-    op = ScriptedOperator(start, waypoints, max_velocity=v, max_acceleration=a, max_jerk=j, orientation=quat,
-                          tremor_rms_m=opt.tremor_rms_m, seed=seed, events=events, start_delay_s=delay)
-    op._events_list = list(events)
-    return op
+    return ScriptedOperator(start, waypoints, max_velocity=v, max_acceleration=a, max_jerk=j, orientation=quat,
+                            tremor_rms_m=opt.tremor_rms_m, seed=seed, events=events, start_delay_s=delay)
 
 
 # ----------------------------------------------------------------------------- dVRK
@@ -156,7 +152,7 @@ def dvrk_priority(beta: float = 0.5, opt: SimOptions | None = None, period_s: fl
     opt = opt or SimOptions()
     validate_beta(beta)
     sc = scenes.dvrk_scene(beta=beta, eta=eta, eta_d=eta_d, time_limit_s=time_limit_s)
-    sc.config.drift_compensation = drift_compensation
+    sc.config = replace(sc.config, drift_compensation=drift_compensation)
     t_home, r_home = sc.home_targets()
     R = np.eye(3)
     m0 = [np.array([-0.05, 0.0, 0.0]), np.array([0.05, 0.0, 0.0])]
@@ -190,9 +186,9 @@ def dvrk_priority(beta: float = 0.5, opt: SimOptions | None = None, period_s: fl
                        "back_s": t_back}
     slaves = _slaves(sc, opt, period_s, clock)
     masters = [_master("MTML", left, opt, t0, clock), _master("MTMR", right, opt, t0, clock)]
-    pairs = [dict(name=side, master=m, robot=i, scale=DVRK_SCALE, R_registration=R, eta_f=350.0, eta_v=10.0,
+    pairs = [dict(name=side, master=m.name, robot=i, scale=DVRK_SCALE, R_registration=R, eta_f=350.0, eta_v=10.0,
                   force_max=25.0) for i, (side, m) in enumerate(zip(("left", "right"), masters))]
-    return Scenario("dvrk-priority", sc, slaves, pairs, duration_s=left.duration + 0.5,
+    return Scenario("dvrk-priority", sc, slaves, masters, pairs, duration_s=left.duration + 0.5,
                     operators={"left": left, "right": right},
                     meta={"beta": beta, "pegs": [p.tolist() for p in pegs], "push_target": push.tolist(),
                           "hold_s": hold_s, "scale": DVRK_SCALE, "board_press": board_press,
@@ -209,8 +205,7 @@ def infant_peg_transfer(beta: float = 0.5, opt: SimOptions | None = None, period
     opt = opt or SimOptions()
     validate_beta(beta)
     sc = scenes.infant_scene(entry_radius=entry_radius, eta=eta, eta_d=eta_d, time_limit_s=time_limit_s)
-    sc.config.beta = beta
-    sc.config.drift_compensation = drift_compensation
+    sc.config = replace(sc.config, beta=beta, drift_compensation=drift_compensation)
     t_home, r_home = sc.home_targets()
     R = np.eye(3)
     m0 = [np.array([-0.06, 0.0, 0.0]), np.array([0.06, 0.0, 0.0])]
@@ -244,10 +239,10 @@ def infant_peg_transfer(beta: float = 0.5, opt: SimOptions | None = None, period
     right = _operator(m0[1], wpr, _master_quat(r_home[1], R), opt, 4, right_events, v=0.06, a=0.4, j=4.0)
     slaves = _slaves(sc, opt, period_s, clock)
     masters = [_master("MTML", left, opt, t0, clock), _master("MTMR", right, opt, t0, clock)]
-    pairs = [dict(name=side, master=m, robot=i, scale=INFANT_SCALE, R_registration=R, eta_f=100.0, eta_v=10.0,
+    pairs = [dict(name=side, master=m.name, robot=i, scale=INFANT_SCALE, R_registration=R, eta_f=100.0, eta_v=10.0,
                   force_max=15.0) for i, (side, m) in enumerate(zip(("left", "right"), masters))]
     duration = max(left.duration, right.duration) + 0.5
-    return Scenario("infant-peg-transfer", sc, slaves, pairs, duration_s=duration,
+    return Scenario("infant-peg-transfer", sc, slaves, masters, pairs, duration_s=duration,
                     operators={"left": left, "right": right},
                     meta={"beta": sc.config.beta, "entry_radius": entry_radius, "scale": INFANT_SCALE,
                           "clutch_s": [t_clutch, t_clutch + 0.4]})

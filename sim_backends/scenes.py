@@ -38,8 +38,9 @@ class Scene:
     def robot_names(self) -> list[str]:
         return [k.name for k in self.kins]
 
-    def make_qp(self) -> TeleopQP:
-        return TeleopQP(self.kins, self.constraints, self.config)
+    def make_qp(self, dt: float | None = None) -> TeleopQP:
+        """Problem (6) over this scene; ``dt`` (s) is the control period (default: the config's)."""
+        return TeleopQP(self.kins, self.constraints, self.config, dt=dt)
 
     def home_targets(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Tip poses at q0 (the targets that keep every robot where it starts)."""

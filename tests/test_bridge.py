@@ -33,8 +33,8 @@ def make(events=None, trajectory=None, registration=None, scale=0.5, overruns=3,
         ev = events[i] if events else [(0.0, "operator_present", True)]
         masters.append(ScriptedMaster(f"MTM{i}", trajectory=(lambda t, f=traj: f(t - T0)),
                                       events=[(T0 + te, f, v) for te, f, v in ev], clock=clock))
-    pairs = [PairConfig(f"pair{i}", m, i, scale=scale, R_registration=registration) for i, m in enumerate(masters)]
-    b = Bridge(sc, slaves, pairs, TeleopParams(period_s=DT))
+    pairs = [PairConfig(f"pair{i}", m.name, i, scale=scale, R_registration=registration) for i, m in enumerate(masters)]
+    b = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=DT))
     b.recorder = Recorder(b, int(duration / DT) + 10)
     runner = Runner(b, LoopConfig(period_s=DT, overrun_fault_count=overruns, simulated=not isinstance(clock, RealClock)), clock)
     return b, runner, slaves, masters
@@ -158,7 +158,7 @@ def _displace_encoders(slave, at, joint, offset):
     """From clock time ``at`` on, ``slave``'s encoders read ``joint`` ``offset`` (rad or m) away
     from where it was commanded (the arm knocked aside, a joint the servo cannot hold): the
     measured position no longer follows the setpoint. Until a re-enable re-captures the setpoint."""
-    real = slave.read
+    real = slave.on_read
     state = {"displaced": True}
 
     def read(now):
@@ -168,7 +168,7 @@ def _displace_encoders(slave, at, joint, offset):
             snap.position[joint] += offset
         return snap
 
-    slave.read = read
+    slave.on_read = read
     return state
 
 
@@ -387,7 +387,7 @@ def test_exceptions_in_a_driver_become_a_fault():
             snap.position = np.zeros(5)  # wrong shape
         return snap
 
-    masters[0].read = broken
+    masters[0].on_read = broken
     runner.run(1.0)
     assert any(e.source == masters[0].name for e in b.events if e.level == "warning")
     # the loop survived both and every command it sent stayed finite

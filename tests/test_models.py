@@ -1,6 +1,6 @@
 """Robot models: pinocchio FK of the URDFs against an independent numpy DH implementation.
 
-The DH tables below are typed again from REFERENCE.md section 2 (and the infant-arm stand-in
+The DH tables below are typed again from docs/dvrk-kinematics.md (and the infant-arm stand-in
 geometry documented in infant_arm.urdf); nothing here imports the generator except the drift
 and rpy tests.
 """

@@ -1,5 +1,7 @@
 """Problem (6) on OSQP: optimum against an independent solver, beta split, switching error,
 joint limits, near-parallel shafts, and explicit statuses with a safe command on failure."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import quadprog
@@ -32,7 +34,7 @@ def test_optimum_matches_quadprog_along_trajectories(scene):
     compare with quadprog (dense active set) on the same problem: same optimum, constraints met."""
     sc = infant_scene() if scene == "infant" else dvrk_scene()
     # quadprog needs a strictly convex objective: damping on every joint for this comparison
-    sc.config.lambdas = [[0.01] * k.n for k in sc.kins]
+    sc.config = replace(sc.config, lambdas=[[0.01] * k.n for k in sc.kins])
     qp = sc.make_qp()
     t0, r0 = sc.home_targets()
     qs = [q.copy() for q in sc.q0]
@@ -209,8 +211,7 @@ def test_non_finite_inputs_give_status_and_zero_command(where, value):
 
 def test_iteration_limit_gives_status_and_zero_command():
     sc = infant_scene()
-    sc.config.max_iter = 1
-    sc.config.fallback = False
+    sc.config = replace(sc.config, max_iter=1, fallback=False)
     qp = sc.make_qp()
     t, r = sc.home_targets()
     res = qp.step(sc.q0, [x + 0.02 for x in t], r)
@@ -221,8 +222,7 @@ def test_iteration_limit_gives_status_and_zero_command():
 def test_daqp_fallback_when_osqp_stalls():
     """With OSQP cut off after one iteration the fallback still returns the exact optimum."""
     sc = infant_scene()
-    sc.config.lambdas = [[0.01] * 7] * 2
-    sc.config.max_iter = 1
+    sc.config = replace(sc.config, lambdas=[[0.01] * 7] * 2, max_iter=1)
     qp = sc.make_qp()
     t, r = sc.home_targets()
     res = qp.step(sc.q0, [x + [0.03, 0.0, 0.03] for x in t], r)
@@ -236,8 +236,8 @@ def test_daqp_fallback_when_osqp_stalls():
 
 def test_certification_scales_a_violating_solution_back():
     sc = infant_scene()
-    sc.config.margin = 0.0       # no tightening: OSQP's tolerance alone would leave violations
-    sc.config.eps_abs = sc.config.eps_rel = 1e-3
+    # no tightening: OSQP's tolerance alone would leave violations
+    sc.config = replace(sc.config, margin=0.0, eps_abs=1e-3, eps_rel=1e-3)
     qp = sc.make_qp()
     t, r = sc.home_targets()
     qs = [q.copy() for q in sc.q0]
@@ -337,7 +337,7 @@ def test_diagnostics_name_every_constraint_and_robot():
 
 def test_osqp_is_retried_after_a_fallback_streak():
     sc = infant_scene()
-    sc.config.fallback_cycles = 5
+    sc.config = replace(sc.config, fallback_cycles=5)
     qp = sc.make_qp()
     t, r = sc.home_targets()
     real = qp._solve

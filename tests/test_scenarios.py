@@ -5,6 +5,7 @@ quantization), as the paper computed its figures from the robots' encoders.
 """
 import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -141,9 +142,9 @@ def _wrist_into_limit(controller_margin: float = 0.0, opt: SimOptions | None = N
         op = ScriptedOperator(np.zeros(3), wps, orientation=r, tremor_rms_m=opt.tremor_rms_m, seed=10 + i,
                               events=[(0.0, "operator_present", True)], start_delay_s=t0 + 0.3)
         masters.append(SimMaster(f"MTM{i}", op, hand_stiffness=opt.hand_stiffness, clock=clock))
-    pairs = [PairConfig(side, mst, i, scale=0.5, eta_f=350.0, eta_v=10.0, force_max=25.0)
+    pairs = [PairConfig(side, mst.name, i, scale=0.5, eta_f=350.0, eta_v=10.0, force_max=25.0)
              for i, (side, mst) in enumerate(zip(("left", "right"), masters))]
-    b = Bridge(sc, slaves, pairs, TeleopParams(period_s=0.001))
+    b = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=0.001))
     b.recorder = Recorder(b, int(WRIST_RUN_S / 0.001) + 10)
     Runner(b, LoopConfig(period_s=0.001), clock).run(WRIST_RUN_S)
     return b, slaves
@@ -194,9 +195,13 @@ def test_scenario_servos_have_hard_stops_beyond_the_model_limits():
         hard_stops(scn.scene.kins[0], SimOptions(hard_stop_margin_rad=-0.01))
 
 
-def test_infant_peg_transfer_keeps_entry_spheres_and_cuboids():
-    res = run_scenario("infant-peg-transfer", controller={"transfers": 1})
-    s = res.summary
+@pytest.fixture(scope="module")
+def infant_run():
+    return run_scenario("infant-peg-transfer", controller={"transfers": 1})
+
+
+def test_infant_peg_transfer_keeps_entry_spheres_and_cuboids(infant_run):
+    s = infant_run.summary
     c = s["constraints"]
     assert s["final_state"] == "FOLLOWING" and not s["faults"]
     entry = max(c[f"{side}/entry_sphere"]["max_violation_mm"] for side in ("left", "right"))
@@ -263,3 +268,18 @@ def test_cli_realtime_run_on_the_real_clock(tmp_path):
     s = json.loads((next(tmp_path.iterdir()) / "summary.json").read_text())
     assert s["realtime"] is True and s["cycles"] + s["loop"]["skipped_slots"] >= 450
     assert s["loop"]["lateness_us"]["median"] is not None
+
+
+SUMMARIES = pathlib.Path(__file__).parent / "data" / "scenario_summaries.json"
+
+
+def test_summaries_are_unchanged_by_the_restructuring(dvrk_runs, infant_run):
+    """Simulated runs are deterministic: the summary of each scenario run here (every field but
+    the wall-clock timing) equals, number for number, the one recorded from the code before the
+    Bridge was split into runner, pairs, watchdogs, events and cycle records."""
+    want = json.loads(SUMMARIES.read_text())
+    got = {f"dvrk-priority beta {b} hold 3": r.summary for b, r in dvrk_runs.items()}
+    got["infant-peg-transfer transfers 1"] = infant_run.summary
+    for key, summary in got.items():
+        s = json.loads(json.dumps({k: v for k, v in summary.items() if k != "loop"}))
+        assert s == want[key], key

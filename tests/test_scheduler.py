@@ -151,8 +151,8 @@ def test_fresh_stats_per_run_and_laps_from_step():
     first = sched.stats
 
     def step(k, now):
-        for i in range(len(PHASES)):
-            sched.stats.lap(i)
+        for name in PHASES:
+            sched.stats.lap(name)
 
     a = sched.run(step, cycles=5)
     assert a is first
@@ -182,7 +182,7 @@ def feed(stats: CycleStats, timer: FakeTimer, lateness_ns, phase_ns, start_slot=
         stats.begin(deadline + late * 1e-9, deadline, start_slot + c)
         for p, d in enumerate(phases):
             timer.t += int(d)
-            stats.lap(p)
+            stats.lap(PHASES[p])
         timer.t += 100                      # time after the last lap still counts in total
         stats.end()
 
@@ -262,7 +262,7 @@ def test_real_clock_short_run_sane():
 
     def step(k, now):
         seen.append(now)
-        sched.stats.lap(0)
+        sched.stats.lap(PHASES[0])
 
     stats = sched.run(step, cycles=300)
     assert stats.cycles == 300

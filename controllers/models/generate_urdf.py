@@ -54,7 +54,7 @@ class Joint:
     effort: float = 0.0
 
 
-# --- DH tables (REFERENCE.md section 2) ------------------------------------------------------
+# --- DH tables (docs/dvrk-kinematics.md) ---------------------------------------------------
 
 # PSM Classic with large needle driver, modified DH. Velocity limits: yaw/pitch 1.5 rad/s,
 # insertion 0.15 m/s, roll/wrist 3 rad/s. Efforts: yaw/pitch 5 N m, insertion 20 N (placeholders),

@@ -1,0 +1,126 @@
+"""Watchdogs: pure functions of a device snapshot, the command, the limits and the time.
+
+Each returns a ``Fault`` (or a reason string) or ``None``; none has side effects, so every rule is
+testable on its own and the bridge applies them in one place (``Bridge.update``). A new
+watchdog goes here, with a code in ``events.Code`` and a test.
+
+Freshness has one rule (``fresh``): a valid stamp (> 0) no older than the timeout less half a
+period (a sample stamped just after the previous cycle counts as one cycle old, not two).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import MasterSnapshot, OperatingState, SlaveSnapshot
+from drivers.base import all_finite as finite
+
+from .events import Code
+
+# A master quaternion whose squared norm is outside this window is garbage, not a rounding error
+# (drivers normalise; a zero or wildly scaled quaternion is a broken device or decoder).
+QUAT_NORM2_MIN, QUAT_NORM2_MAX = 0.25, 4.0
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A watchdog verdict: which device, which code, and a message for the operator."""
+
+    source: str
+    code: Code
+    message: str
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Watchdog limits in SI units (s, rad, m); ``track`` is the per-joint tracking-error limit of
+    each robot (rad for revolute joints, m for prismatic ones)."""
+
+    period_s: float
+    slave_timeout_s: float
+    master_timeout_s: float
+    track: tuple[np.ndarray, ...]
+
+
+def quat_ok(q: np.ndarray) -> bool:
+    """A usable orientation: a finite 4-vector of plausible norm."""
+    n2 = float(q @ q) if q.shape == (4,) else math.nan
+    return math.isfinite(n2) and QUAT_NORM2_MIN < n2 < QUAT_NORM2_MAX
+
+
+def fresh(stamp: float, now: float, timeout_s: float, period_s: float) -> bool:
+    """The freshness rule shared by every device: a valid stamp within the timeout."""
+    return stamp > 0.0 and now - stamp <= timeout_s - 0.5 * period_s
+
+
+def _age_problem(snap, now: float, timeout_s: float, period_s: float) -> str | None:
+    """No data, stale, or not ENABLED: the first reason a device's snapshot cannot be used."""
+    if snap is None or snap.stamp <= 0.0:
+        return "no data"
+    if not fresh(snap.stamp, now, timeout_s, period_s):
+        return f"stale ({(now - snap.stamp) * 1e3:.1f} ms old)"
+    if snap.state is not OperatingState.ENABLED:
+        return snap.state.value
+    return None
+
+
+def slave_fault(name: str, snap: SlaveSnapshot | None, q_cmd: np.ndarray, track: np.ndarray,
+                now: float, lim: Limits, detail: str = "") -> Fault | None:
+    """The running watchdogs of one slave, in order: data, age, device state, finite values,
+    shape, and the servo tracking error against the setpoint (like the dVRK PID limits).
+    ``detail``: the driver's status message, quoted in a FAULT report."""
+    if snap is None or snap.stamp <= 0.0:
+        return Fault(name, Code.SLAVE_NO_DATA, "no valid joint state")
+    if not fresh(snap.stamp, now, lim.slave_timeout_s, lim.period_s):
+        age = now - snap.stamp
+        return Fault(name, Code.SLAVE_STALE, f"joint state is {age * 1e3:.1f} ms old "
+                     f"(limit {lim.slave_timeout_s * 1e3:.1f} ms)")
+    if snap.state is OperatingState.FAULT:
+        return Fault(name, Code.SLAVE_FAULT, f"slave reports FAULT ({detail or 'no detail'})")
+    if snap.state is not OperatingState.ENABLED:
+        return Fault(name, Code.SLAVE_NOT_ENABLED, f"slave is {snap.state.value}")
+    if not finite(snap.position, snap.velocity):
+        return Fault(name, Code.SLAVE_NON_FINITE, "non-finite joint state")
+    if snap.position.shape != q_cmd.shape:
+        return Fault(name, Code.SLAVE_SHAPE, f"{snap.position.shape} joint values, expected {q_cmd.shape}")
+    err = np.abs(snap.position - q_cmd)
+    if (err > track).any():
+        j = int(np.argmax(err - track))
+        return Fault(name, Code.TRACKING_ERROR, f"joint {j + 1} is {err[j]:.4f} from its setpoint "
+                     f"(limit {track[j]:.4f})")
+    return None
+
+
+def slave_unusable(snap: SlaveSnapshot | None, n: int, now: float, lim: Limits) -> str | None:
+    """Why a slave's snapshot cannot be taken as its hold position while enabling (None: it can)."""
+    why = _age_problem(snap, now, lim.slave_timeout_s, lim.period_s)
+    if why is not None:
+        return why
+    if snap.position.shape != (n,) or snap.velocity.shape != (n,):
+        return f"{snap.position.shape} joint values, expected ({n},)"
+    if not finite(snap.position, snap.velocity):
+        return "non-finite joint state"
+    return None
+
+
+def master_fault(name: str, snap: MasterSnapshot | None, detail: str = "") -> Fault | None:
+    """A master that sends garbage or reports FAULT (a stale master only holds its pair)."""
+    if snap is None:
+        return None
+    if snap.stamp > 0.0 and not (finite(snap.position) and quat_ok(snap.orientation)):
+        return Fault(name, Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion")
+    if snap.state is OperatingState.FAULT:
+        return Fault(name, Code.MASTER_FAULT, f"master reports FAULT ({detail})")
+    return None
+
+
+def master_unusable(snap: MasterSnapshot | None, now: float, lim: Limits) -> str | None:
+    """Why a master cannot drive its pair now (None: fresh, enabled, finite, valid quaternion)."""
+    why = _age_problem(snap, now, lim.master_timeout_s, lim.period_s)
+    if why is not None:
+        return why
+    if not (finite(snap.position) and quat_ok(snap.orientation)):
+        return "non-finite pose or invalid quaternion"
+    return None
