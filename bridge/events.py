@@ -7,6 +7,7 @@ cycle records (like libfranka's control-exception log), so what led up to it can
 from __future__ import annotations
 
 import enum
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -41,6 +42,8 @@ class Code(str, enum.Enum):
     SLAVE_NOT_ENABLED = "slave_not_enabled"
     SLAVE_NON_FINITE = "slave_non_finite"
     SLAVE_SHAPE = "slave_shape"
+    SLAVE_STAMP_FUTURE = "slave_stamp_future"
+    SLAVE_WRITE_FAILED = "slave_write_failed"
     TRACKING_ERROR = "tracking_error"
     # master watchdogs
     MASTER_NON_FINITE = "master_non_finite"
@@ -48,12 +51,16 @@ class Code(str, enum.Enum):
     MASTER_STALE = "master_stale"
     MASTER_NOT_ENABLED = "master_not_enabled"
     MASTER_FRESH = "master_fresh"
+    MASTER_JUMP = "master_jump"
+    MASTER_STAMP_FUTURE = "master_stamp_future"
+    MASTER_WRITE_FAILED = "master_write_failed"
     # controller and loop
     QP_FAILURES = "qp_failures"
     OVERRUN_STORM = "overrun_storm"
     EXCEPTION = "exception"
     DRIVER_EXCEPTION = "driver_exception"
     RECORDER_ERROR = "recorder_error"
+    REPEATED = "repeated"
 
 
 @dataclass
@@ -76,18 +83,59 @@ class Event:
 
 
 class EventLog:
-    """The list of events of a run, and an optional sink called with each (a sink that raises is
-    ignored: logging must never break the loop)."""
+    """The events of a run, bounded and coalesced, and an optional sink called with each (a sink
+    that raises is ignored: logging must never break the loop).
 
-    def __init__(self, sink: Callable[[Event], None] | None = None):
-        self.events: list[Event] = []
+    Coalescing: an event whose (source, code) was emitted less than ``coalesce_s`` ago is counted,
+    not kept; the next one after the interval (or ``flush``) is preceded by one ``repeated``
+    event with the count. Faults are never coalesced (there is one per episode). The buffer keeps
+    the last ``capacity`` events; ``dropped`` counts the older ones it let go."""
+
+    def __init__(self, sink: Callable[[Event], None] | None = None, coalesce_s: float = 1.0,
+                 capacity: int = 10_000):
+        self._events: deque[Event] = deque(maxlen=max(1, int(capacity)))
         self.sink = sink
+        self.coalesce_s = float(coalesce_s)
+        self.dropped = 0
+        self.suppressed = 0
+        self._last: dict[tuple[str, Code], list] = {}   # key -> [t of last kept, count since, cycle]
+
+    @property
+    def events(self) -> list[Event]:
+        """The kept events, oldest first."""
+        return list(self._events)
 
     def emit(self, t: float, cycle: int, level: Level, source: str, code: Code, message: str,
-             records: list | None = None) -> Event:
-        """Append an event and hand it to the sink."""
-        ev = Event(t, cycle, Level(level), source, Code(code), message, records or [])
-        self.events.append(ev)
+             records: list | None = None) -> Event | None:
+        """Append an event (or count it, if coalesced) and hand it to the sink."""
+        level, code = Level(level), Code(code)
+        if level is not Level.FAULT and self.coalesce_s > 0.0:
+            key = (source, code)
+            seen = self._last.get(key)
+            if seen is not None and t - seen[0] < self.coalesce_s:
+                seen[1] += 1
+                self.suppressed += 1
+                return None
+            if seen is not None and seen[1]:
+                self._repeated(t, cycle, source, code, seen)
+            self._last[key] = [t, 0, cycle]
+        return self._keep(Event(t, cycle, level, source, code, message, records or []))
+
+    def flush(self, t: float, cycle: int) -> None:
+        """Report every pending count (at the end of a run)."""
+        for (source, code), seen in list(self._last.items()):
+            if seen[1]:
+                self._repeated(t, cycle, source, code, seen)
+                seen[1] = 0
+
+    def _repeated(self, t: float, cycle: int, source: str, code: Code, seen: list) -> None:
+        self._keep(Event(t, cycle, Level.INFO, source, Code.REPEATED,
+                         f"{code.value} from {source} repeated {seen[1]} more times in {t - seen[0]:.1f} s"))
+
+    def _keep(self, ev: Event) -> Event:
+        if len(self._events) == self._events.maxlen:
+            self.dropped += 1
+        self._events.append(ev)
         if self.sink is not None:
             try:
                 self.sink(ev)

@@ -145,7 +145,8 @@ class Pair:
     """Runtime state of one master-slave pair (see the module docstring)."""
 
     def __init__(self, cfg: PairConfig, master: MasterDevice, period_s: float, ramp: RampLimits,
-                 alignment_tolerance: float, emit: Emit, slave_pose: SlavePose):
+                 alignment_tolerance: float, emit: Emit, slave_pose: SlavePose,
+                 tool_speed_m_s: float = math.inf, tool_angular_speed_rad_s: float = math.inf):
         self.cfg = cfg
         self.name = cfg.name
         self.master = master
@@ -168,6 +169,23 @@ class Pair:
         self.force = np.zeros(3)
         self.command = MasterCommand()
         self.alignment_error = math.nan
+        # plausibility of the master stream (the bridge's watchdogs set these)
+        self.seq = -1                   # last seq seen, and the bridge time it arrived
+        self.arrival = 0.0
+        self.prev_position: np.ndarray | None = None
+        self.prev_stamp = 0.0
+        self.settle = 0                 # plausible samples still needed after a jump
+        self.write_failed = False       # the last force command did not reach the master
+        self.why_unusable: str | None = "no data"
+        # the desired tool pose moves no faster than this (m and rad per cycle)
+        self.max_step = tool_speed_m_s * period_s
+        self.max_turn = tool_angular_speed_rad_s * period_s
+
+    @property
+    def usable(self) -> bool:
+        """The master may drive the slave: fresh, settled after a jump, and its last force
+        command got through."""
+        return self.fresh and self.settle == 0 and not self.write_failed
 
     @property
     def running(self) -> bool:
@@ -194,7 +212,8 @@ class Pair:
     def transition(self) -> None:
         """Apply the first running transition whose condition holds (see ``TRANSITIONS``)."""
         snap = self.snap
-        inp = Inputs(self.fresh, self.fresh and snap.clutch, self.fresh and snap.operator_present)
+        ok = self.usable
+        inp = Inputs(ok, ok and snap.clutch, ok and snap.operator_present)
         for condition, target, why in TRANSITIONS[self.state]:
             if condition(inp):
                 if target is TeleopState.FOLLOWING:
@@ -209,10 +228,22 @@ class Pair:
         if self.state is TeleopState.FOLLOWING:
             snap = self.snap
             t_tgt, r_tgt = self.mapping.target(snap.position, snap.orientation)
-            self.t_d, self.r_d = self.ramp.apply(t_tgt, r_tgt)
+            self.t_d, self.r_d = self._capped(*self.ramp.apply(t_tgt, r_tgt))
         else:
             self.t_d, self.r_d = self.hold_t, self.hold_r
         return self.t_d, self.r_d
+
+    def _capped(self, t: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The Cartesian speed cap: move from last cycle's desired pose towards (t, r) by at most
+        ``max_step`` (m) and ``max_turn`` (rad)."""
+        d = t - self.t_d
+        n = math.sqrt(float(d @ d))
+        if n > self.max_step:
+            t = self.t_d + d * (self.max_step / n)
+        angle = Q.angle_between(self.r_d, r)
+        if angle > self.max_turn:
+            r = Q.slerp(self.r_d, r, self.max_turn / angle)
+        return t, r
 
     def _try_follow(self, why: str) -> None:
         snap = self.snap

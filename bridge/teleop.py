@@ -69,6 +69,18 @@ class TeleopParams:
     ramp_max_velocity: float = 2.0              # 1/s on the 0..1 blend from slave pose to target
     ramp_max_acceleration: float = 8.0
     ramp_max_jerk: float = 60.0
+    # Plausibility of master samples: faster than this between two samples is a jump (the pair
+    # holds, re-aligns, and may follow again after master_settle_cycles plausible samples).
+    master_speed_limit_m_s: float = 2.0
+    master_settle_cycles: int = 50
+    # Cartesian speed cap on every desired tool pose (a last line behind the jump gate).
+    tool_speed_limit_m_s: float = 1.0
+    tool_angular_speed_limit_rad_s: float = 10.0
+    # How far a device stamp may lie ahead of the bridge clock before the sample is rejected.
+    future_stamp_tolerance_s: float = 0.002
+    # Events: repeats of one (source, code) within this interval are counted, not kept.
+    event_coalesce_s: float = 1.0
+    event_buffer: int = 10_000
 
 
 class Bridge:
@@ -99,16 +111,18 @@ class Bridge:
         self.slaves = list(slaves)
         self.dt = p.period_s
         self.qp = scene.make_qp(dt=p.period_s)
-        self.log = EventLog(on_event)
+        self.log = EventLog(on_event, p.event_coalesce_s, p.event_buffer)
         ramp = RampLimits(p.ramp_max_velocity, p.ramp_max_acceleration, p.ramp_max_jerk)
         self.pairs = [Pair(c, by_name[c.master], p.period_s, ramp, p.alignment_tolerance, self.emit,
-                           self._slave_pose) for c in pairs]
+                           self._slave_pose, p.tool_speed_limit_m_s, p.tool_angular_speed_limit_rad_s)
+                      for c in pairs]
         n = [k.n for k in self.kins]
         self.limits = WD.Limits(
             period_s=p.period_s, slave_timeout_s=p.slave_timeout_cycles * p.period_s,
             master_timeout_s=p.master_timeout_cycles * p.period_s,
             track=tuple(np.array([p.tracking_error_limit_m if t == "P" else p.tracking_error_limit_rad
-                                  for t in k.joint_types]) for k in self.kins))
+                                  for t in k.joint_types]) for k in self.kins),
+            future_s=p.future_stamp_tolerance_s, master_speed_m_s=p.master_speed_limit_m_s)
         self.cycle = 0
         self.now = 0.0
         self.heartbeat = 0
@@ -126,6 +140,9 @@ class Bridge:
         self.cmd_valid = [False] * len(n)
         self.qdot = [np.zeros(m) for m in n]
         self.slave_snaps: list[SlaveSnapshot | None] = [None] * len(self.slaves)
+        # per slave: the last seq seen and the bridge time it arrived (freshness by arrival)
+        self._slave_seq = [-1] * len(self.slaves)
+        self._slave_arrival = [0.0] * len(self.slaves)
         self.t_d = [np.zeros(3) for _ in self.kins]
         self.r_d = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in self.kins]
         self.cycles = CycleLog(sum(n), len(n), len(self.pairs))
@@ -233,10 +250,14 @@ class Bridge:
             self.slave_snaps[i] = snap = dev.read(now)
             if snap is None:
                 self._driver_error(dev)
+            elif snap.seq != self._slave_seq[i]:
+                self._slave_seq[i], self._slave_arrival[i] = snap.seq, now
         for pr in self.pairs:
-            pr.snap = pr.master.read(now)
-            if pr.snap is None:
+            pr.snap = snap = pr.master.read(now)
+            if snap is None:
                 self._driver_error(pr.master)
+            elif snap.seq != pr.seq:
+                pr.seq, pr.arrival = snap.seq, now
 
     def update(self) -> None:
         """Requests, watchdogs, state machines, Problem (6), integration, Eq. (7); then the
@@ -295,7 +316,8 @@ class Bridge:
         """Every device is checked before any state-specific code runs."""
         now, lim = self.now, self.limits
         for pr in self.pairs:  # every state: nothing may act on an old freshness verdict
-            pr.fresh = WD.master_unusable(pr.snap, now, lim) is None
+            pr.why_unusable = WD.master_unusable(pr.snap, now, lim, pr.arrival)
+            pr.fresh = pr.why_unusable is None
         st = self.state
         if st in (TeleopState.DISABLED, TeleopState.FAULT):
             return
@@ -304,7 +326,8 @@ class Bridge:
             return
         # Running (ALIGNING / FOLLOWING / CLUTCHED): every watchdog.
         for i, (dev, snap) in enumerate(zip(self.slaves, self.slave_snaps)):
-            f = WD.slave_fault(dev.name, snap, self.q_cmd[i], lim.track[i], now, lim, dev.status.message)
+            f = WD.slave_fault(dev.name, snap, self.q_cmd[i], lim.track[i], now, lim, dev.status.message,
+                               self._slave_arrival[i])
             if f is not None:
                 return self.fault(f.source, f.code, f.message)
         for pr in self.pairs:
@@ -312,20 +335,43 @@ class Bridge:
             if f is not None:
                 return self.fault(f.source, f.code, f.message)
             if pr.fresh:
+                self._gate(pr)
                 pr.filter.update(pr.snap.position)
                 if pr.stale_reported:
                     pr.stale_reported = False
                     self.emit(Level.INFO, pr.master.name, Code.MASTER_FRESH, "master data fresh again")
             elif not pr.stale_reported:
                 pr.stale_reported = True
+                pr.prev_position = None  # no jump test across a gap: following re-aligns anyway
                 snap = pr.snap
-                if snap is not None and snap.stamp > 0 and snap.state is not OperatingState.ENABLED:
+                if snap is not None and snap.stamp > 0 and WD.in_future(snap.stamp, now, lim):
+                    self.emit(Level.WARNING, pr.master.name, Code.MASTER_STAMP_FUTURE,
+                              f"master sample rejected: {pr.why_unusable}; {pr.name} holds, force zero")
+                elif snap is not None and snap.stamp > 0 and snap.state is not OperatingState.ENABLED:
                     self.emit(Level.WARNING, pr.master.name, Code.MASTER_NOT_ENABLED,
                               f"master is {snap.state.value}: {pr.name} holds, force zero, re-align to follow")
                 else:
                     age = (now - snap.stamp) * 1e3 if snap is not None and snap.stamp > 0 else math.inf
                     self.emit(Level.WARNING, pr.master.name, Code.MASTER_STALE,
                               f"master data {age:.1f} ms old: {pr.name} holds, force zero, re-align to follow")
+
+    def _gate(self, pr: Pair) -> None:
+        """The plausibility gate on a fresh master sample: a jump while following holds the pair
+        (ALIGNING) and following may resume only after ``master_settle_cycles`` plausible samples."""
+        snap = pr.snap
+        # Only a following pair turns master motion into slave motion: in the other states the
+        # references are captured again before following starts, so a jump there moves nothing.
+        jump = WD.master_jump(pr.prev_position, pr.prev_stamp, snap, self.limits) \
+            if pr.state is TeleopState.FOLLOWING else None
+        pr.prev_position, pr.prev_stamp = snap.position.copy(), snap.stamp
+        if jump is not None:
+            pr.settle = self.params.master_settle_cycles
+            pr.filter.reset(snap.position)
+            self.emit(Level.WARNING, pr.master.name, Code.MASTER_JUMP,
+                      f"{jump}: {pr.name} holds and re-aligns")
+            pr.enter(TeleopState.ALIGNING, "master sample implausible")
+        elif pr.settle:
+            pr.settle -= 1
 
     def _request_all(self, command: str) -> None:
         for dev in self._devices():
@@ -339,7 +385,7 @@ class Bridge:
         now, lim = self.now, self.limits
         waiting = []
         for i, (dev, snap) in enumerate(zip(self.slaves, self.slave_snaps)):
-            why = WD.slave_unusable(snap, self.kins[i].n, now, lim)
+            why = WD.slave_unusable(snap, self.kins[i].n, now, lim, self._slave_arrival[i])
             if why is None:
                 # hold exactly where the slave is while the others come up (keeps its watchdog fed)
                 self.q_cmd[i] = np.array(snap.position, dtype=float)
@@ -350,7 +396,7 @@ class Bridge:
                 waiting.append(f"{dev.name} ({why})")
         for pr in self.pairs:
             if not pr.fresh:
-                waiting.append(f"{pr.master.name} ({WD.master_unusable(pr.snap, now, lim)})")
+                waiting.append(f"{pr.master.name} ({pr.why_unusable})")
         if waiting:
             if now - self._enable_t0 > self.params.enable_timeout_s:
                 self.fault("bridge", Code.ENABLE_TIMEOUT, f"not enabled after {self.params.enable_timeout_s:.1f} s: "
@@ -446,7 +492,8 @@ class Bridge:
             if not self.cmd_valid[i] or self.state is TeleopState.DISABLED:
                 continue
             if not dev.write(now, SlaveCommand(self.q_cmd[i].copy(), self.qdot[i].copy(), hb)):
-                self._driver_error(dev)
+                # the slave no longer gets setpoints: nothing else is safe
+                self.fault(dev.name, Code.SLAVE_WRITE_FAILED, f"setpoint not sent: {dev.io_error}")
         for pr in self.pairs:
             f = pr.force
             if pr.state is not TeleopState.FOLLOWING or not np.isfinite(f).all():
@@ -455,8 +502,17 @@ class Bridge:
             if pr.snap is not None and f.any() and WD.finite(pr.snap.orientation):
                 f = _rotate_into_body(pr.snap.orientation, f)
             pr.command = MasterCommand(force=f, torque=np.zeros(3), heartbeat=hb)
-            if not pr.master.write(now, pr.command):
-                self._driver_error(pr.master)
+            ok = pr.master.write(now, pr.command)
+            if not ok and not pr.write_failed:
+                # the operator may be feeling a stale force: hold this pair, zero its force (sent
+                # with the next write that gets through), and follow again only after that
+                self.emit(Level.WARNING, pr.master.name, Code.MASTER_WRITE_FAILED,
+                          f"force not sent: {pr.master.io_error}; {pr.name} holds, force zero")
+                pr.zero_force()
+                if pr.state in (TeleopState.FOLLOWING, TeleopState.CLUTCHED):
+                    pr.enter(TeleopState.ALIGNING, "force command failed")
+            pr.write_failed = not ok
+        self._update_state()
 
     # ------------------------------------------------------------------ telemetry
     def telemetry(self) -> dict:

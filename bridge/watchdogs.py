@@ -36,12 +36,16 @@ class Fault:
 @dataclass(frozen=True)
 class Limits:
     """Watchdog limits in SI units (s, rad, m); ``track`` is the per-joint tracking-error limit of
-    each robot (rad for revolute joints, m for prismatic ones)."""
+    each robot (rad for revolute joints, m for prismatic ones); ``future_s``: how far a stamp may
+    lie ahead of the bridge clock (clock offsets) before the sample is rejected;
+    ``master_speed_m_s``: the fastest plausible master motion between two samples."""
 
     period_s: float
     slave_timeout_s: float
     master_timeout_s: float
     track: tuple[np.ndarray, ...]
+    future_s: float = 0.002
+    master_speed_m_s: float = 2.0
 
 
 def quat_ok(q: np.ndarray) -> bool:
@@ -50,41 +54,61 @@ def quat_ok(q: np.ndarray) -> bool:
     return math.isfinite(n2) and QUAT_NORM2_MIN < n2 < QUAT_NORM2_MAX
 
 
-def fresh(stamp: float, now: float, timeout_s: float, period_s: float) -> bool:
-    """The freshness rule shared by every device: a valid stamp within the timeout."""
-    return stamp > 0.0 and now - stamp <= timeout_s - 0.5 * period_s
+def fresh(stamp: float, now: float, timeout_s: float, period_s: float, arrival: float | None = None) -> bool:
+    """The freshness rule shared by every device: a valid stamp within the timeout and, when
+    ``arrival`` is given (the bridge-clock time the device's ``seq`` last advanced), a sample that
+    arrived within the timeout too: a driver that re-stamps a hung sample is stale."""
+    limit = timeout_s - 0.5 * period_s
+    return stamp > 0.0 and now - stamp <= limit and (arrival is None or now - arrival <= limit)
 
 
-def _age_problem(snap, now: float, timeout_s: float, period_s: float) -> str | None:
-    """No data, stale, or not ENABLED: the first reason a device's snapshot cannot be used."""
+def in_future(stamp: float, now: float, lim: Limits) -> bool:
+    """A stamp ahead of the bridge clock by more than ``lim.future_s``: never fresh, rejected."""
+    return stamp - now > lim.future_s
+
+
+def _age_problem(snap, now: float, timeout_s: float, lim: Limits, arrival: float | None) -> str | None:
+    """No data, a stamp in the future, stale, or not ENABLED: the first reason a device's snapshot
+    cannot be used."""
     if snap is None or snap.stamp <= 0.0:
         return "no data"
-    if not fresh(snap.stamp, now, timeout_s, period_s):
-        return f"stale ({(now - snap.stamp) * 1e3:.1f} ms old)"
+    if in_future(snap.stamp, now, lim):
+        return f"stamp {(snap.stamp - now) * 1e3:.1f} ms in the future"
+    if not fresh(snap.stamp, now, timeout_s, lim.period_s, arrival):
+        age = now - min(snap.stamp, arrival if arrival is not None else snap.stamp)
+        return f"stale ({age * 1e3:.1f} ms old)"
     if snap.state is not OperatingState.ENABLED:
         return snap.state.value
     return None
 
 
 def slave_fault(name: str, snap: SlaveSnapshot | None, q_cmd: np.ndarray, track: np.ndarray,
-                now: float, lim: Limits, detail: str = "") -> Fault | None:
-    """The running watchdogs of one slave, in order: data, age, device state, finite values,
-    shape, and the servo tracking error against the setpoint (like the dVRK PID limits).
-    ``detail``: the driver's status message, quoted in a FAULT report."""
+                now: float, lim: Limits, detail: str = "", arrival: float | None = None) -> Fault | None:
+    """The running watchdogs of one slave, in order: data, stamp, age (by stamp and by arrival of
+    a new ``seq``), device state, finite values, shapes, and the servo tracking error against the
+    setpoint (like the dVRK PID limits). ``detail``: the driver's status message, quoted in a
+    FAULT report."""
     if snap is None or snap.stamp <= 0.0:
         return Fault(name, Code.SLAVE_NO_DATA, "no valid joint state")
-    if not fresh(snap.stamp, now, lim.slave_timeout_s, lim.period_s):
-        age = now - snap.stamp
-        return Fault(name, Code.SLAVE_STALE, f"joint state is {age * 1e3:.1f} ms old "
-                     f"(limit {lim.slave_timeout_s * 1e3:.1f} ms)")
+    if in_future(snap.stamp, now, lim):
+        return Fault(name, Code.SLAVE_STAMP_FUTURE, f"joint state stamped {(snap.stamp - now) * 1e3:.1f} ms "
+                     f"in the future (tolerance {lim.future_s * 1e3:.1f} ms)")
+    if not fresh(snap.stamp, now, lim.slave_timeout_s, lim.period_s, arrival):
+        limit_ms = lim.slave_timeout_s * 1e3
+        if not fresh(snap.stamp, now, lim.slave_timeout_s, lim.period_s):
+            return Fault(name, Code.SLAVE_STALE, f"joint state is {(now - snap.stamp) * 1e3:.1f} ms old "
+                         f"(limit {limit_ms:.1f} ms)")
+        return Fault(name, Code.SLAVE_STALE, f"no new sample for {(now - arrival) * 1e3:.1f} ms (seq {snap.seq} "
+                     f"re-stamped; limit {limit_ms:.1f} ms)")
     if snap.state is OperatingState.FAULT:
         return Fault(name, Code.SLAVE_FAULT, f"slave reports FAULT ({detail or 'no detail'})")
     if snap.state is not OperatingState.ENABLED:
         return Fault(name, Code.SLAVE_NOT_ENABLED, f"slave is {snap.state.value}")
     if not finite(snap.position, snap.velocity):
         return Fault(name, Code.SLAVE_NON_FINITE, "non-finite joint state")
-    if snap.position.shape != q_cmd.shape:
-        return Fault(name, Code.SLAVE_SHAPE, f"{snap.position.shape} joint values, expected {q_cmd.shape}")
+    if snap.position.shape != q_cmd.shape or snap.velocity.shape != q_cmd.shape:
+        return Fault(name, Code.SLAVE_SHAPE, f"{snap.position.shape} joint positions and {snap.velocity.shape} "
+                     f"velocities, expected {q_cmd.shape}")
     err = np.abs(snap.position - q_cmd)
     if (err > track).any():
         j = int(np.argmax(err - track))
@@ -93,9 +117,10 @@ def slave_fault(name: str, snap: SlaveSnapshot | None, q_cmd: np.ndarray, track:
     return None
 
 
-def slave_unusable(snap: SlaveSnapshot | None, n: int, now: float, lim: Limits) -> str | None:
+def slave_unusable(snap: SlaveSnapshot | None, n: int, now: float, lim: Limits,
+                   arrival: float | None = None) -> str | None:
     """Why a slave's snapshot cannot be taken as its hold position while enabling (None: it can)."""
-    why = _age_problem(snap, now, lim.slave_timeout_s, lim.period_s)
+    why = _age_problem(snap, now, lim.slave_timeout_s, lim, arrival)
     if why is not None:
         return why
     if snap.position.shape != (n,) or snap.velocity.shape != (n,):
@@ -116,11 +141,26 @@ def master_fault(name: str, snap: MasterSnapshot | None, detail: str = "") -> Fa
     return None
 
 
-def master_unusable(snap: MasterSnapshot | None, now: float, lim: Limits) -> str | None:
+def master_unusable(snap: MasterSnapshot | None, now: float, lim: Limits,
+                    arrival: float | None = None) -> str | None:
     """Why a master cannot drive its pair now (None: fresh, enabled, finite, valid quaternion)."""
-    why = _age_problem(snap, now, lim.master_timeout_s, lim.period_s)
+    why = _age_problem(snap, now, lim.master_timeout_s, lim, arrival)
     if why is not None:
         return why
     if not (finite(snap.position) and quat_ok(snap.orientation)):
         return "non-finite pose or invalid quaternion"
+    return None
+
+
+def master_jump(prev_position: np.ndarray | None, prev_stamp: float, snap: MasterSnapshot,
+                lim: Limits) -> str | None:
+    """A master sample implausibly far from the previous one: the speed between the two samples
+    (over at least one period) beyond ``lim.master_speed_m_s``. Returns the reason, or None."""
+    if prev_position is None:
+        return None
+    step = float(np.linalg.norm(snap.position - prev_position))
+    dt = max(snap.stamp - prev_stamp, lim.period_s)
+    if step > lim.master_speed_m_s * dt:
+        return (f"master moved {step * 1e3:.1f} mm in {dt * 1e3:.1f} ms ({step / dt:.2f} m/s, "
+                f"limit {lim.master_speed_m_s:g} m/s)")
     return None

@@ -5,6 +5,8 @@
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 C4 = np.diag([1.0, -1.0, -1.0, -1.0])
@@ -76,6 +78,16 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Rotation angle (rad, in [0, pi]) between the orientations a and b (sign-invariant)."""
     c = abs(float(np.dot(a, b))) / (np.linalg.norm(a) * np.linalg.norm(b))
     return 2.0 * float(np.arccos(min(1.0, c)))
+
+
+def slerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The orientation a fraction ``s`` in [0, 1] of the way from a to b along the shorter arc."""
+    b = b if float(np.dot(a, b)) >= 0.0 else -b
+    c = min(1.0, float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    th = math.acos(c)
+    if th < 1e-9:
+        return normalize(a + s * (b - a))
+    return normalize((math.sin((1.0 - s) * th) * a + math.sin(s * th) * b) / math.sin(th))
 
 
 def switching_error(r: np.ndarray, r_d: np.ndarray) -> tuple[np.ndarray, float]:
