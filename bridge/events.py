@@ -31,6 +31,8 @@ class Code(str, enum.Enum):
     DISABLED = "disabled"
     ENABLE_TIMEOUT = "enable_timeout"
     STATE_COMMAND = "state_command"
+    STOP_REQUESTED = "stop_requested"   # the run was asked to stop (SIGTERM, SIGINT)
+    SHUTDOWN = "shutdown"               # the last event of a run: devices shut down
     # per-pair state changes (the value is the state's name in lower case)
     ALIGNING = "aligning"
     FOLLOWING = "following"
