@@ -1,17 +1,24 @@
 """teleop-bridge: constrained teleoperation of surgical robots (Marinho et al., ICRA 2019).
 
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
-                    [--summary FILE.json] [--plots DIR] [--out DIR]
+                    [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE
   teleop-bridge bench controller|loop
+
+SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
+a second one exits at once (128 + the signal number) after zeroing the masters.
+Exit status: 0 done, 2 usage (a bad flag or value, an output place that cannot be written),
+3 configuration error, 4 the run ended in FAULT, 130/143 a second SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
 import json
+import math
 import pathlib
 import sys
+import tempfile
 import time
 
 
@@ -37,9 +44,91 @@ def _progress_printer(stream=sys.stderr):
     return show
 
 
-def _run(args) -> int:
+# Exit status of every command (README, "Usage").
+EXIT_OK = 0          # done (also: stopped by SIGTERM or SIGINT, outputs written)
+EXIT_USAGE = 2       # bad command line: unknown flag, bad flag value, an output path that cannot be written
+EXIT_CONFIG = 3      # configuration error: the file, or the file combined with the flags
+EXIT_FAULT = 4       # the run ended in FAULT (outputs written; the summary says why)
+# A second SIGTERM or SIGINT exits at once with 128 + the signal number (143, 130): runtime.SignalStop.
+
+
+class UsageError(Exception):
+    """A command-line value that cannot be used; the message names the flag."""
+
+    def __init__(self, flag: str, message: str):
+        super().__init__(f"{flag}: {message}")
+
+
+def _seconds_arg(text: str) -> float:
+    """argparse type: seconds, a finite number in (0, config.DURATION_MAX_S] (the cap the
+    configuration file puts on ``duration_s``)."""
+    from .config import DURATION_MAX_S as hi
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, found {text!r}") from None
+    if not (math.isfinite(v) and 0.0 < v <= hi):
+        raise argparse.ArgumentTypeError(f"expected seconds in (0, {hi:g}], found {text}")
+    return v
+
+
+def _steps_arg(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {text}")
+    return v
+
+
+def _beta_arg(text: str) -> float:
+    """argparse type: beta in (0, 1) (controllers.qp.validate_beta says why not 0 or 1)."""
     from controllers.qp import validate_beta
 
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), found {text!r}") from None
+    try:
+        validate_beta(v)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return v
+
+
+def _writable_dir(flag: str, path, what: str = "folder") -> pathlib.Path:
+    """``path`` as a folder that exists (created with its parents) and takes a new file."""
+    p = pathlib.Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(flag, f"{p} is a file, expected a {what}")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as exc:
+        raise UsageError(flag, f"cannot write in {what} {p}: {exc.strerror or exc}") from None
+    return p
+
+
+def _writable_file(flag: str, path) -> pathlib.Path:
+    """``path`` as a file that can be written (checked before a run, not after it)."""
+    p = pathlib.Path(path)
+    if p.is_dir():
+        raise UsageError(flag, f"{p} is a folder, expected a file name")
+    _writable_dir(flag, p.parent, what="folder for the file")
+    if p.exists():
+        try:
+            with p.open("a"):   # opened for appending: the contents are left alone
+                pass
+        except OSError as exc:
+            raise UsageError(flag, f"cannot write {p}: {exc.strerror or exc}") from None
+    return p
+
+
+def _run(args) -> int:
     from . import config as C
     from .realtime import RealtimeSettings
 
@@ -47,20 +136,13 @@ def _run(args) -> int:
         cfg = C.load(args.config) if args.config else C.RunConfig()
     except C.ConfigError as exc:
         print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_CONFIG
+    # flag values were checked by the parser (a bad one exits EXIT_USAGE there)
     if args.scenario:
         cfg.scenario = args.scenario
     if args.beta is not None:
-        try:
-            validate_beta(args.beta)
-        except ValueError as exc:
-            print(f"teleop-bridge: --beta: {exc}", file=sys.stderr)
-            return 3
         cfg.beta = args.beta
     if args.duration is not None:
-        if not args.duration > 0:
-            print(f"teleop-bridge: --duration: expected seconds > 0, found {args.duration}", file=sys.stderr)
-            return 3
         cfg.duration_s = args.duration
     if args.realtime:
         cfg.realtime = True
@@ -68,42 +150,78 @@ def _run(args) -> int:
         C.check_combination(cfg, f"{cfg.source} with the command-line options")
     except C.ConfigError as exc:
         print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_CONFIG
     if cfg.realtime and cfg.loop.realtime == RealtimeSettings():
         # No [loop.realtime] section: use the settings that hold 1 kHz on these machines; each
         # is applied only when permitted (a log line says which were not).
         cfg.loop.realtime = RealtimeSettings.recommended()
 
+    # Every output place is checked before the run: a run must not end with nowhere to put it.
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    try:
+        out_root = _writable_dir("--out", args.out)
+        summary_path = _writable_file("--summary", args.summary) if args.summary else None
+        plots_dir = _writable_dir("--plots", args.plots) if args.plots else None
+        out_dir = _writable_dir("--out", out_root / f"{stamp}-{cfg.scenario}")
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    summary_path = summary_path or out_dir / "summary.json"
+    plots_dir = plots_dir or out_dir
+    events_path = out_dir / "events.jsonl"
+
+    from .event_file import EventFileWriter
     from .plots import plot_run
+    from .runtime import SignalStop
     from .scenario_run import run_scenario, summary_table
 
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out_dir = pathlib.Path(args.out) / f"{stamp}-{cfg.scenario}"
-    out_dir.mkdir(parents=True, exist_ok=True)
     mode = "real clock" if cfg.realtime else "simulated time"
     beta_txt = f" beta {cfg.beta}" if cfg.beta is not None else ""
     print(f"teleop-bridge: scenario {cfg.scenario}{beta_txt}, {mode}; outputs in {out_dir}/", file=sys.stderr)
-    events_path = out_dir / "events.jsonl"
-    with events_path.open("w") as ev_file:
-        def on_event(ev):
-            ev_file.write(json.dumps(ev.as_dict()) + "\n")
-
-        res = run_scenario(cfg.scenario, beta=cfg.beta, duration=cfg.duration_s, realtime=cfg.realtime,
-                           loop=cfg.loop, sim=cfg.sim, controller=cfg.controller, teleop=cfg.teleop,
-                           progress=None if args.quiet else _progress_printer(), on_event=on_event)
-    summary = res.summary
-    summary_path = pathlib.Path(args.summary) if args.summary else out_dir / "summary.json"
-    summary_path.parent.mkdir(parents=True, exist_ok=True)
-    summary_path.write_text(json.dumps(summary, indent=2))
-    plots_dir = pathlib.Path(args.plots) if args.plots else out_dir
-    pngs = plot_run(res, plots_dir)
-    print(summary_table(summary))
-    print()
-    print(f"summary: {summary_path}")
-    print(f"events:  {events_path}")
-    for p in pngs:
-        print(f"plot:    {p}")
-    return 0
+    # SIGTERM/SIGINT stop the run in order until the outputs are written (the previous handlers
+    # are back afterwards). The events file is written by its own thread, started here, before
+    # the run applies the real-time settings (a thread inherits the FIFO policy and CPU).
+    with SignalStop() as stop:
+        writer = EventFileWriter(events_path.open("w"))
+        try:
+            res = run_scenario(cfg.scenario, beta=cfg.beta, duration=cfg.duration_s, realtime=cfg.realtime,
+                               loop=cfg.loop, sim=cfg.sim, controller=cfg.controller, teleop=cfg.teleop,
+                               progress=None if args.quiet else _progress_printer(), on_event=writer.put,
+                               stop=stop)
+        finally:
+            writer_done = writer.close()
+        summary = res.summary
+        summary["events_file"] = {"path": str(events_path), "written": writer.written,
+                                  "dropped": writer.dropped + writer.lost, "error": writer.error}
+        summary_path.write_text(json.dumps(summary, indent=2))
+        pngs = plot_run(res, plots_dir)
+        print(summary_table(summary))
+        print()
+        print(f"summary: {summary_path}")
+        print(f"events:  {events_path}")
+        for p in pngs:
+            print(f"plot:    {p}")
+        if not pngs:
+            print(f"plots:   none (the run recorded {summary['cycles']} cycles)")
+        sys.stdout.flush()
+        if not writer_done:
+            print(f"teleop-bridge: {events_path}: the writer did not finish (a stuck file?); "
+                  f"{writer.pending} events not written", file=sys.stderr)
+        if writer.dropped or writer.error:
+            print(f"teleop-bridge: {events_path}: {writer.dropped + writer.lost} of "
+                  f"{len(summary['events'])} events not written"
+                  + (f" ({writer.dropped} found the queue full)" if writer.dropped else "")
+                  + (f" (write error: {writer.error})" if writer.error else "")
+                  + "; the summary has them all", file=sys.stderr)
+        stopped_by = summary["loop"].get("stopped_by")
+        if stopped_by:
+            print(f"teleop-bridge: stopped by {stopped_by} after {summary['cycles']} cycles; slaves held, "
+                  f"masters at zero force, devices shut down, outputs written", file=sys.stderr)
+        if summary["final_state"] == "FAULT":
+            print(f"teleop-bridge: the run ended in FAULT ({res.bridge.fault_reason}); exit status {EXIT_FAULT}",
+                  file=sys.stderr)
+            return EXIT_FAULT
+    return EXIT_OK
 
 
 def _check_config(args) -> int:
@@ -113,7 +231,7 @@ def _check_config(args) -> int:
         cfg = C.load(args.file)
     except C.ConfigError as exc:
         print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_CONFIG
     print(f"{args.file}: ok (scenario {cfg.scenario}, period {cfg.loop.period_s * 1e3:g} ms, "
           f"driver {cfg.sim.driver}, {'real clock' if cfg.realtime else 'simulated time'})")
     return 0
@@ -127,7 +245,7 @@ def _bench(args) -> int:
     else:
         out = bench.loop(seconds=args.seconds)
     print(json.dumps(out, indent=2))
-    return 0
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,8 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the bridge (default: scenario dvrk-priority, beta 0.5, simulated)")
     r.add_argument("--config", help="TOML configuration file (see deploy/examples/)")
     r.add_argument("--scenario", choices=["dvrk-priority", "infant-peg-transfer"])
-    r.add_argument("--beta", type=float, help="robot priority weight in (0, 1) (Table I: 0.5, 0.99, 0.01)")
-    r.add_argument("--duration", type=float, help="seconds to run (default: the scenario's script)")
+    r.add_argument("--beta", type=_beta_arg, help="robot priority weight in (0, 1) (Table I: 0.5, 0.99, 0.01)")
+    r.add_argument("--duration", type=_seconds_arg,
+                   help="seconds to run, at most 86400 (default: the scenario's script)")
     r.add_argument("--realtime", action="store_true", help="run on the real clock instead of simulated time")
     r.add_argument("--summary", help="write the summary JSON here (default: in the run folder)")
     r.add_argument("--plots", help="write the PNG plots here (default: in the run folder)")
@@ -150,8 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_check_config)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
     b.add_argument("what", choices=["controller", "loop"])
-    b.add_argument("--steps", type=int, default=3000, help="controller: consecutive steps per case")
-    b.add_argument("--seconds", type=float, default=10.0, help="loop: seconds per run")
+    b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
+    b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
     b.set_defaults(func=_bench)
     return p
 
@@ -161,10 +280,13 @@ def main(argv: list[str] | None = None) -> int:
 
     logging.basicConfig(level=logging.INFO, format="teleop-bridge: %(message)s")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:   # argparse: --help (0) or bad usage (2, with a message naming the flag)
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     if not getattr(args, "func", None):
         parser.print_help()
-        return 2
+        return EXIT_USAGE
     return args.func(args)
 
 

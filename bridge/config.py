@@ -53,10 +53,12 @@ def _num(lo=-math.inf, hi=math.inf, lo_open=False, integer=False, hi_open=False)
 _BOOL = (lambda v: isinstance(v, bool), "true or false")
 _NONE_OR_INT = (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "an integer >= 0")
 
+DURATION_MAX_S = 24 * 3600.0   # the longest run (file: duration_s; command line: --duration)
+
 _TOP = {
     "scenario": (lambda v: v in SCENARIOS, "one of " + ", ".join(SCENARIOS)),
     "beta": _num(0.0, 1.0, lo_open=True, hi_open=True),  # see controllers.qp.validate_beta
-    "duration_s": _num(0.0, 24 * 3600.0, lo_open=True),
+    "duration_s": _num(0.0, DURATION_MAX_S, lo_open=True),
     "realtime": _BOOL,
 }
 _LOOP = {

@@ -32,9 +32,16 @@ def _rows(qp, prefix: str):
     return [i for i, n in enumerate(qp.names) if n.startswith(prefix)]
 
 
+MIN_CYCLES = 2   # fewer recorded cycles than this: no plots (nothing to draw a line through)
+
+
 def plot_run(res, out_dir: str | pathlib.Path) -> list[pathlib.Path]:
+    """The run's figures as PNGs in ``out_dir``; none (an empty list) for a run shorter than
+    ``MIN_CYCLES`` recorded cycles (a run stopped at once, a ``--duration`` below one period)."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if res.bridge.recorder is None or res.bridge.recorder.n < MIN_CYCLES:
+        return []
     if res.scenario.name == "dvrk-priority":
         return [_dvrk_fig3(res, out / "fig3_trajectories_force.png"), _dvrk_shafts(res, out / "shaft_distance.png")]
     return [_infant_fig6(res, out / "fig6_entry_sphere.png"), _infant_fig7(res, out / "fig7_cuboid_walls.png")]
@@ -79,7 +86,8 @@ def _dvrk_shafts(res, path):
     fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(_t(res), d, "k-", lw=1.0, label="shaft-shaft distance (encoders)")
     ax.axhline(b.qp.d_safe[i] * 1e3, color="r", ls="--", label="d_safe")
-    ax.set_ylim(0, max(40.0, float(np.nanmin(d)) + 10))
+    finite = d[np.isfinite(d)]
+    ax.set_ylim(0, max(40.0, float(finite.min()) + 10 if finite.size else 0.0))
     ax.set_xlabel("time (s)")
     ax.set_ylabel("mm")
     ax.grid(alpha=0.3)

@@ -1,15 +1,24 @@
 """Runs a ``Bridge`` on a clock: start devices, enable, loop at a fixed period, shut down.
 
 The same code runs on the real clock (the service, ``--realtime``) and on the simulated clock
-(tests and scenarios, deterministic and faster than real time).
+(tests and scenarios, deterministic and faster than real time). ``SignalStop`` turns SIGTERM and
+SIGINT into an orderly stop of a run.
 """
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import sys
+import threading
+import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
+
+from drivers.base import MasterCommand
 
 from .clock import RealClock, SimClock
+from .events import Code, Level
 from .realtime import RealtimeSettings, apply as apply_realtime
 from .scheduler import Scheduler
 from .teleop import Bridge
@@ -43,6 +52,7 @@ class Runner:
         self.applied = None
         self.applied_settings: dict = {}
         self.t_start = None
+        self.stop_reason: str | None = None   # why the last run stopped early (should_stop)
 
     def telemetry(self) -> dict:
         """The bridge's snapshot plus the loop's timing statistics (off the hot path)."""
@@ -53,11 +63,17 @@ class Runner:
         return out
 
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
-            progress_every_s: float = 0.5, enable: bool = True, should_stop=None):
-        """Start the devices, enable (unless ``enable`` is False), loop for ``duration`` s (or
-        until ``should_stop()``), then restore the real-time settings and shut down. Returns the
+            progress_every_s: float = 0.5, enable: bool = True,
+            should_stop: Callable[[], object] | None = None):
+        """Start the devices, enable (unless ``enable`` is False), loop for ``duration`` s or
+        until ``should_stop()`` is true (checked before each cycle; a string it returns is the
+        reason, e.g. ``"SIGTERM"``, kept in ``stop_reason`` and in a ``stop_requested`` event).
+        Then hold (every slave its current setpoint again, every master zero force), shut the
+        devices down (``Bridge.shutdown``: zero force, disable, deactivate, shut down; then a
+        ``shutdown`` event, the run's last), and restore the real-time settings. Returns the
         loop's ``CycleStats``; ``progress(elapsed, duration)`` is called every ``progress_every_s``."""
         b = self.bridge
+        self.stop_reason = None
         b.startup()
         if enable:
             b.enable()
@@ -94,12 +110,129 @@ class Runner:
             # off (a generation-2 collection over the devices' histories takes tens of ms).
             self.applied = apply_realtime(RealtimeSettings(freeze_gc=self.loop.realtime.freeze_gc), log)
         self.applied_settings = self.applied.as_dict()  # what took effect (restore() undoes it)
+
+        def stop_now() -> bool:
+            why = should_stop()
+            if why and self.stop_reason is None:
+                self.stop_reason = why if isinstance(why, str) else "stop requested"
+            return bool(why)
+
         try:
-            stats = self.scheduler.run(step, duration=duration, should_stop=should_stop)
+            stats = self.scheduler.run(step, duration=duration,
+                                       should_stop=None if should_stop is None else stop_now)
         finally:
-            if self.applied is not None:
-                self.applied.restore()
-            b.shutdown()
-        if progress is not None:
+            try:
+                if self.stop_reason is not None:
+                    b.emit(Level.INFO, "bridge", Code.STOP_REQUESTED,
+                           f"{self.stop_reason}: stopping the run; slaves hold, masters at zero force")
+                self._hold_and_shut_down()
+            finally:
+                if self.applied is not None:
+                    self.applied.restore()
+        if progress is not None and self.stop_reason is None:
             progress(duration, duration)
         return stats
+
+    def _hold_and_shut_down(self) -> None:
+        b = self.bridge
+        try:
+            b.safe_state()   # zero joint velocity, zero every master's force
+            b.write()        # the slaves get their current setpoint again (hold), masters zero force
+        finally:
+            b.shutdown()     # zero force once more, then disable, deactivate, shut down
+            b.emit(Level.INFO, "bridge", Code.SHUTDOWN, "devices shut down; masters at zero force")
+
+
+class SignalStop:
+    """SIGTERM and SIGINT, for the duration of a ``with`` block, become an orderly stop.
+
+    Use the instance as ``Runner.run(should_stop=...)``: after the first signal it returns the
+    signal's name, so the loop ends before its next cycle and the runner holds the slaves, zeroes
+    the masters, shuts the devices down and restores the real-time settings; the caller then writes
+    its outputs. A line on stderr says which signal arrived. A second signal exits at once
+    (``os._exit(128 + signal number)``: 130 for SIGINT, 143 for SIGTERM, what a shell reports for a
+    process killed by that signal), after writing a zero-force ``MasterCommand`` to every master
+    given to ``attach``; nothing else is written then (summary, plots, the events not yet on disk),
+    and the OS releases the real-time settings (memory locks, the scheduling policy and
+    ``/dev/cpu_dma_latency`` die with the process).
+
+    Leaving the block restores the handlers that were there before. Handlers can only be set from
+    the main thread; elsewhere the block installs nothing (and ``installed`` is False).
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self, signals: Sequence[int] = SIGNALS, stream=None):
+        self.signals = tuple(signals)
+        self.stream = stream
+        self.reason: str | None = None     # the first signal's name
+        self.installed = False
+        self._previous: dict[int, object] = {}
+        self._masters: list = []
+        self._now: Callable[[], float] = time.monotonic
+        self._heartbeat: Callable[[], int] = lambda: 0
+
+    def __call__(self) -> str | None:
+        """``should_stop``: the first signal's name once one arrived, else None."""
+        return self.reason
+
+    def attach(self, masters: Sequence, now: Callable[[], float],
+               heartbeat: Callable[[], int] | None = None) -> None:
+        """The master devices a second signal zeroes before exiting, the clock ``now`` to stamp
+        that write, and where to read the bridge's heartbeat (the write carries the next one)."""
+        self._masters = list(masters)
+        self._now = now
+        if heartbeat is not None:
+            self._heartbeat = heartbeat
+
+    def __enter__(self) -> "SignalStop":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.signals:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            self.installed = True
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, prev in self._previous.items():
+            signal.signal(sig, prev if prev is not None else signal.SIG_DFL)
+        self._previous.clear()
+        self.installed = False
+
+    def zero_masters(self) -> list[str]:
+        """Write zero force to every attached master (``write`` never raises); their names."""
+        try:
+            now, hb = self._now(), self._heartbeat() + 1
+        except Exception:
+            now, hb = time.monotonic(), 0
+        done = []
+        for m in self._masters:
+            m.write(now, MasterCommand(heartbeat=hb))
+            done.append(m.name)
+        return done
+
+    def _handle(self, signum, frame) -> None:
+        name = signal.Signals(signum).name
+        if self.reason is None:
+            self.reason = name
+            self._say(f"{name} received: stopping (slaves hold, masters at zero force, outputs "
+                      f"written); send a second signal to exit at once")
+            return
+        zeroed = self.zero_masters()
+        code = 128 + signum
+        self._say(f"second signal ({name}) during the stop: exiting at once with status {code}; "
+                  f"zero force written to {', '.join(zeroed) if zeroed else 'no master (none attached)'}; "
+                  f"summary and plots not written")
+        os._exit(code)
+
+    def _say(self, text: str) -> None:
+        # a signal handler may interrupt a write to sys.stderr: write to the descriptor directly
+        line = f"teleop-bridge: {text}\n"
+        stream = self.stream or sys.stderr
+        try:
+            os.write(stream.fileno(), line.encode())
+        except Exception:
+            try:
+                stream.write(line)
+                stream.flush()
+            except Exception:
+                pass

@@ -25,8 +25,12 @@ class RunResult:
 
 def run_scenario(name: str, beta: float | None = None, duration: float | None = None, realtime: bool = False,
                  loop: LoopConfig | None = None, sim: S.SimOptions | None = None, controller: dict | None = None,
-                 teleop: dict | None = None, progress=None, on_event=None) -> RunResult:
-    """Build scenario ``name``, run it on the simulated (or real) clock, summarise from encoders."""
+                 teleop: dict | None = None, progress=None, on_event=None, stop=None) -> RunResult:
+    """Build scenario ``name``, run it on the simulated (or real) clock, summarise from encoders.
+
+    ``stop``: a ``runtime.SignalStop`` (or anything with ``attach(masters, now, heartbeat)`` and a
+    ``should_stop`` call): it is given the masters and ends the loop when it says so; the summary's
+    ``loop.stopped_by`` is its reason (None for a run that ran its duration)."""
     loop = loop or LoopConfig()
     loop.simulated = not realtime
     clock = RealClock() if realtime else SimClock(start=SIM_START_S)
@@ -43,11 +47,14 @@ def run_scenario(name: str, beta: float | None = None, duration: float | None = 
                     on_event=on_event)
     bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
     runner = Runner(bridge, loop, clock)
+    if stop is not None:
+        stop.attach([pr.master for pr in bridge.pairs], clock.now, lambda: bridge.heartbeat)
     # the scripts start at t0; start the loop there too so operator time and run time agree
     clock.sleep_until(kw["t0"])
-    stats = runner.run(duration, progress=progress)
+    stats = runner.run(duration, progress=progress, should_stop=stop)
     metrics = bridge.recorder.encoder_metrics(bridge)
     summary = summarize(scn, bridge, stats, metrics, duration, realtime)
+    summary["loop"]["stopped_by"] = runner.stop_reason
     return RunResult(scn, bridge, stats, summary, metrics)
 
 

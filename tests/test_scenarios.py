@@ -246,7 +246,8 @@ def test_cli_run_writes_summary_plots_and_events(tmp_path, capsys):
     pngs = sorted(p.name for p in run_dir.glob("*.png"))
     assert pngs == ["fig3_trajectories_force.png", "shaft_distance.png"]
     assert all((run_dir / p).stat().st_size > 10_000 for p in pngs)
-    assert (run_dir / "events.jsonl").read_text().count("\n") >= 3
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert len(events) >= 3 and events == s["events"]   # every event reached the file, in order
     out = capsys.readouterr().out
     assert "shaft_shaft" in out and "tracking error" in out
 
@@ -255,17 +256,23 @@ def test_cli_run_writes_summary_plots_and_events(tmp_path, capsys):
     (["run", "--beta", "1.5"], "--beta: beta must be in (0, 1), got 1.5"),
     (["run", "--beta", "1"], "--beta: beta must be in (0, 1), got 1.0: at 0 or 1 one robot's objective vanishes"),
     (["run", "--beta", "0"], "use 0.99 or 0.01 for near-absolute priority"),
-    (["run", "--duration", "-1"], "--duration: expected seconds > 0"),
+    (["run", "--duration", "-1"], "--duration: expected seconds in (0, 86400], found -1"),
 ])
 def test_cli_rejects_bad_arguments_clearly(argv, message, capsys):
-    assert cli.main(argv) == 3
+    assert cli.main(argv) == 2   # usage (a bad flag value); 3 is for configuration files
     assert message in capsys.readouterr().err
 
 
 def test_cli_realtime_run_on_the_real_clock(tmp_path):
-    rc = cli.main(["run", "--realtime", "--duration", "0.5", "--quiet", "--out", str(tmp_path)])
+    # On the shared 2-core VMs the first cycles on the real clock often run 10 overruns in a row
+    # (an overrun storm: FAULT, exit status 4); this test is about the real clock, not that
+    # watchdog, so the storm threshold is set out of reach.
+    cfg = tmp_path / "rt.toml"
+    cfg.write_text("realtime = true\n\n[loop]\noverrun_fault_count = 10000\n")
+    out = tmp_path / "out"
+    rc = cli.main(["run", "--config", str(cfg), "--realtime", "--duration", "0.5", "--quiet", "--out", str(out)])
     assert rc == 0
-    s = json.loads((next(tmp_path.iterdir()) / "summary.json").read_text())
+    s = json.loads((next(out.iterdir()) / "summary.json").read_text())
     assert s["realtime"] is True and s["cycles"] + s["loop"]["skipped_slots"] >= 450
     assert s["loop"]["lateness_us"]["median"] is not None
 
@@ -282,4 +289,7 @@ def test_summaries_are_unchanged_by_the_restructuring(dvrk_runs, infant_run):
     got["infant-peg-transfer transfers 1"] = infant_run.summary
     for key, summary in got.items():
         s = json.loads(json.dumps({k: v for k, v in summary.items() if k != "loop"}))
+        # since then every run ends with a "shutdown" event (the runner's, after Bridge.shutdown)
+        assert s["events"][-1]["code"] == "shutdown", key
+        s["events"] = s["events"][:-1]
         assert s == want[key], key
