@@ -22,7 +22,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import models
-from .quaternion import haminus4
+from .quaternion import from_rotation, haminus4
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -113,8 +113,10 @@ class RobotKinematics:
         # the placements returned above are fresh copies: no aliasing with the next update
         self.t = M.translation.copy()
         self.R = M.rotation.copy()
-        x, y, z, w = pin.Quaternion(self.R).coeffs()
-        self.r = np.array([w, x, y, z])
+        # not pin.Quaternion(R): with pinocchio 4.1 / eigenpy 3.13 it leaks 80 B per call when R is
+        # a C-ordered array, as here (measured; a Fortran-ordered R does not leak). from_rotation
+        # gives the same quaternion, bit for bit and in the same hemisphere.
+        self.r = from_rotation(self.R)
         self.shaft_p = Ms.translation.copy()
         self.shaft_u = Ms.rotation[:, 2].copy()
 
@@ -131,5 +133,4 @@ class RobotKinematics:
         d = self.model.createData()
         pin.framesForwardKinematics(self.model, d, np.asarray(q, dtype=float))
         M = d.oMf[self.tip_id]
-        x, y, z, w = pin.Quaternion(M.rotation).coeffs()
-        return M.translation.copy(), np.array([w, x, y, z])
+        return M.translation.copy(), from_rotation(M.rotation)

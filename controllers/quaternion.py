@@ -61,6 +61,47 @@ def from_matrix(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0.0 else -q
 
 
+def from_rotation(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> quaternion (w, x, y, z) exactly as ``pinocchio.Quaternion(R)`` gives it
+    (Eigen's ``Quaternion(Matrix3)``, Shoemake's form of Shepperd's method), bit for bit, without
+    the pinocchio call (with pinocchio 4.1 / eigenpy 3.13 it leaks 80 B per call for a C-ordered R).
+
+    Pivot: w when the trace is > 0 (then w >= 1/2), else the axis of the largest diagonal entry
+    (then that component is >= 1/2): the divisor is never small, so no cancellation near identity
+    or near 180 deg. Hemisphere (kept from pinocchio, so nothing downstream changes): w > 0 when the
+    trace is > 0, else the pivot component is > 0 and w may be negative (rotations of 120 deg or
+    more). Not renormalised (R is orthonormal to rounding). ``from_matrix`` is the w >= 0,
+    normalised variant for registration matrices.
+
+    Plain floats, one allocation: a kinematics update calls this every cycle.
+    """
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    t = m00 + (m11 + m22)  # Eigen's unrolled trace sums this way (the last bit of w depends on it)
+    if t > 0.0:
+        t = math.sqrt(t + 1.0)
+        w = 0.5 * t
+        t = 0.5 / t
+        return np.array([w, (m21 - m12) * t, (m02 - m20) * t, (m10 - m01) * t])
+    if m11 > m00:
+        i = 2 if m22 > m11 else 1
+    else:
+        i = 2 if m22 > m00 else 0
+    if i == 0:
+        t = math.sqrt(m00 - m11 - m22 + 1.0)
+        x = 0.5 * t
+        t = 0.5 / t
+        return np.array([(m21 - m12) * t, x, (m10 + m01) * t, (m20 + m02) * t])
+    if i == 1:
+        t = math.sqrt(m11 - m22 - m00 + 1.0)
+        y = 0.5 * t
+        t = 0.5 / t
+        return np.array([(m02 - m20) * t, (m01 + m10) * t, y, (m21 + m12) * t])
+    t = math.sqrt(m22 - m00 - m11 + 1.0)
+    z = 0.5 * t
+    t = 0.5 / t
+    return np.array([(m10 - m01) * t, (m02 + m20) * t, (m12 + m21) * t, z])
+
+
 def to_matrix(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q / np.linalg.norm(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
