@@ -1,8 +1,11 @@
-"""Benchmarks that print figures (not timed tests): ``teleop-bridge bench controller|loop``."""
+"""Benchmarks that print figures (not timed tests): ``teleop-bridge bench controller|loop|soak``."""
 from __future__ import annotations
 
+import collections
+import ctypes
 import gc
 import math
+import sys
 import time
 
 import numpy as np
@@ -135,3 +138,231 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
             "qp_failures": bridge.qp_failures_total,
         }
     return out
+
+
+# ----------------------------------------------------------------------------- soak
+SOAK_SCENARIOS = ("dvrk-priority", "infant-peg-transfer")
+# The scenario devices keep their last 10k commands (drivers.mock.DEFAULT_HISTORY_LEN, 10 s at
+# 1 kHz): memory grows until they are full, so the slope is fitted only after a warm-up of at least
+# SOAK_WARMUP_S and SOAK_WARMUP_CYCLES (when the loop overruns, 10k cycles take longer than 10 s).
+SOAK_WARMUP_S = 20.0
+SOAK_WARMUP_CYCLES = 12_000
+
+
+def _memory() -> tuple[int, int]:
+    """(VmRSS, RssAnon) of this process in bytes, from /proc/self/status (Linux)."""
+    rss = anon = -1
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                rss = int(line.split()[1]) * 1024
+            elif line.startswith("RssAnon:"):
+                anon = int(line.split()[1]) * 1024
+    return rss, anon
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def _heap_reader():
+    """A function giving the bytes allocated through malloc (glibc's mallinfo2: in use in the
+    arenas plus mmapped chunks), or None where that is not available. Unlike RSS it does not
+    move when pages are touched for the first time, only when memory is allocated."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        fn = libc.mallinfo2
+    except (OSError, AttributeError):
+        return None
+    fn.restype = _MallInfo2
+
+    def heap() -> int:
+        m = fn()
+        return int(m.uordblks + m.hblkhd)
+    return heap
+
+
+class _PingPong:
+    """A scripted operator played forwards, then backwards, then forwards again, from clock time
+    ``start`` (set when the loop starts): scripts start and end with the hand at rest, so the
+    path, and the buttons, repeat without a jump for as long as the soak runs."""
+
+    def __init__(self, op, length_s: float):
+        self.op = op
+        self.length = float(length_s)
+        self.start = math.inf
+
+    def _script_time(self, t: float) -> float:
+        s = t - self.start
+        if s <= 0.0:
+            return s
+        s = math.fmod(s, 2.0 * self.length)
+        return s if s <= self.length else 2.0 * self.length - s
+
+    def hand(self, t: float):
+        return self.op.hand(self._script_time(t))
+
+    def buttons(self, t: float):
+        return self.op.buttons(self._script_time(t))
+
+
+def _slope_per_s(t: np.ndarray, y: np.ndarray) -> float | None:
+    """Least-squares slope of y over t (units of y per second); None with fewer than 3 samples."""
+    if len(t) < 3:
+        return None
+    return float(np.polyfit(t - t[0], y.astype(float) - float(y[0]), 1)[0])
+
+
+def _prefault(recorder) -> int:
+    """Write every page of the recorder's arrays once (what mlockall does to them at start-up), so
+    that recording rows later is not counted as growth. Returns the bytes touched."""
+    total = 0
+    for v in vars(recorder).values():
+        if isinstance(v, np.ndarray) and v.size:
+            np.copyto(v, v.copy())
+            total += v.nbytes
+    return total
+
+
+def soak(minutes: float = 30.0, scenarios=SOAK_SCENARIOS, warmup_s: float = SOAK_WARMUP_S,
+         sample_every_s: float = 1.0, progress_every_s: float = 5.0, period_s: float = 0.001,
+         record: bool = True, realtime: bool = False, stream=None) -> dict:
+    """Each scenario for ``minutes`` on the real clock at 1/period_s (default 1 kHz), its scripts
+    played forwards and backwards in turn (``_PingPong``) so the operators keep working; memory
+    sampled every ``sample_every_s`` from inside the loop. Prints progress to ``stream`` (stderr)
+    every ``progress_every_s`` and returns, per scenario, the least-squares RSS slope in bytes per
+    hour over the samples after the warm-up (``warmup_s`` and SOAK_WARMUP_CYCLES), RSS at the start
+    and end of that window, cycles, overruns and events.
+
+    The recorder is attached as in ``teleop-bridge run`` with its arrays touched before the loop
+    (``record=False``: no recorder). ``realtime``: the recommended real-time settings where
+    permitted (SCHED_FIFO, mlockall, ...); default: gc frozen only, no privileges used. Overrun
+    storms are counted, not turned into a FAULT, so the controller keeps running for the soak."""
+    minutes = float(minutes)
+    if not (math.isfinite(minutes) and minutes > 0.0):
+        raise ValueError(f"minutes must be a finite number > 0, got {minutes!r}")
+    if not (warmup_s >= 0.0 and sample_every_s > 0.0 and progress_every_s > 0.0 and period_s > 0.0):
+        raise ValueError("warmup_s must be >= 0; sample_every_s, progress_every_s and period_s > 0")
+    stream = sys.stderr if stream is None else stream
+    seconds = 60.0 * minutes
+    out = {"minutes_per_scenario": minutes, "period_s": period_s, "warmup_s": warmup_s,
+           "sample_every_s": sample_every_s, "scenarios": {}}
+    for name in scenarios:
+        out["scenarios"][name] = _soak_one(name, seconds, warmup_s, sample_every_s, progress_every_s, period_s,
+                                           record, realtime, stream)
+        gc.collect()
+    return out
+
+
+def _soak_one(name: str, seconds: float, warmup_s: float, sample_every_s: float, progress_every_s: float,
+              period_s: float, record: bool, realtime: bool, stream) -> dict:
+    from sim_backends import scenarios as S
+
+    from .clock import RealClock
+    from .realtime import RealtimeSettings, fifo_permitted
+    from .recorder import Recorder
+    from .runtime import LoopConfig, Runner
+    from .teleop import Bridge, PairConfig, TeleopParams
+
+    clock = RealClock()
+    scn = S.build(name, opt=S.SimOptions(), period_s=period_s, clock=clock, t0=clock.now())
+    script_s = scn.duration_s
+    by_name = {m.name: m for m in scn.masters}
+    players = []
+    for spec in scn.pairs:
+        master = by_name[spec["master"]]
+        if not hasattr(master, "operator"):
+            raise ValueError(f"{name}: master {master.name} is not driven by a scripted operator")
+        master.operator = _PingPong(scn.operators[spec["name"]], script_s)
+        players.append(master.operator)
+    bridge = Bridge(scn.scene, scn.slaves, scn.masters, [PairConfig(**p) for p in scn.pairs],
+                    TeleopParams(period_s=period_s))
+    rec_info = None
+    if record:
+        bridge.recorder = Recorder(bridge, capacity=int(math.ceil(seconds / period_s)) + 16)
+        rec_info = {"rows": bridge.recorder.capacity, "every": bridge.recorder.every,
+                    "prefaulted_MB": round(_prefault(bridge.recorder) / 1e6, 1)}
+    rt = RealtimeSettings.recommended() if realtime and fifo_permitted() else RealtimeSettings(freeze_gc=True)
+    loop = LoopConfig(period_s=period_s, overrun_fault_count=LoopConfig().overrun_fault_count, realtime=rt,
+                      simulated=False)
+    runner = Runner(bridge, loop, clock)
+    storms = [0]
+
+    def on_storm(count: int) -> None:  # counted (the service would FAULT here), the soak goes on
+        storms[0] += 1
+    runner.scheduler.on_overrun_storm = on_storm
+
+    heap = _heap_reader()
+    n = int(seconds / sample_every_s) + 8
+    t_s = np.full(n, np.nan)
+    mem = np.zeros((n, 3), dtype=np.int64)   # VmRSS, RssAnon, malloc heap (bytes)
+    cyc = np.zeros(n, dtype=np.int64)
+    k = [0]
+    next_print = [0.0]
+    stats = runner.scheduler  # runner.scheduler.stats is replaced at the start of each run
+
+    def sample(el: float, duration: float) -> None:
+        i = k[0]
+        if i >= n or el >= duration:  # the call after the loop has ended is not a sample
+            return
+        rss, anon = _memory()
+        t_s[i], mem[i, 0], mem[i, 1] = el, rss, anon
+        mem[i, 2] = heap() if heap is not None else -1
+        cyc[i] = stats.stats.cycles
+        k[0] = i + 1
+        if el >= next_print[0]:
+            next_print[0] += progress_every_s
+            st = stats.stats
+            stream.write(f"soak {name}: {el:6.0f}/{duration:.0f} s  cycles {st.cycles} ({st.cycles / max(el, 1e-9):.0f}/s)"
+                         f"  overruns {st.overruns}  "
+                         f"RSS {rss / 1e6:.1f} MB (anon {anon / 1e6:.1f})  events {len(bridge.events)}  "
+                         f"{bridge.state.name}\n")
+            stream.flush()
+
+    stream.write(f"soak {name}: {seconds:.0f} s on the real clock at {1.0 / period_s:.0f} Hz, script "
+                 f"{script_s:.1f} s played forwards and backwards, warm-up {warmup_s:.0f} s\n")
+    stream.flush()
+    for p in players:
+        p.start = clock.now()
+    st = runner.run(seconds, progress=sample, progress_every_s=sample_every_s)
+    s = st.summary()
+    m = k[0]
+    t_all, mem_all, cyc_all = t_s[:m], mem[:m], cyc[:m]
+    use = (t_all >= warmup_s) & (cyc_all >= SOAK_WARMUP_CYCLES)
+    t_w, mem_w = t_all[use], mem_all[use]
+    slopes = [_slope_per_s(t_w, mem_w[:, j]) for j in range(3)]
+    cycles_per_s = _slope_per_s(t_w, cyc_all[use])
+
+    def per_h(x):
+        return None if x is None else round(x * 3600.0)
+
+    def first_last(j):
+        return (int(mem_w[0, j]), int(mem_w[-1, j])) if len(mem_w) else (None, None)
+
+    per_cycle = slopes[0] / cycles_per_s if slopes[0] is not None and cycles_per_s else None
+    events = bridge.events
+    by_level = collections.Counter(e.level.value for e in events)
+    by_code = collections.Counter(e.code.value for e in events)
+    rss0, rss1 = first_last(0)
+    anon0, anon1 = first_last(1)
+    return {
+        "seconds": seconds, "script_s": round(script_s, 3), "script_passes": round(seconds / script_s, 1),
+        "rss_slope_B_per_h": per_h(slopes[0]),
+        "rss_anon_slope_B_per_h": per_h(slopes[1]),
+        "malloc_heap_slope_B_per_h": per_h(slopes[2]) if heap is not None else None,
+        "rss_slope_B_per_cycle": None if per_cycle is None else round(per_cycle, 3),
+        # the same per-cycle growth at the nominal rate (a loaded machine runs fewer cycles per second)
+        "rss_slope_B_per_h_at_nominal_rate": None if per_cycle is None else round(per_cycle * 3600.0 / period_s),
+        "cycles_per_s": None if cycles_per_s is None else round(cycles_per_s, 1),
+        "rss_start_B": rss0, "rss_end_B": rss1, "rss_anon_start_B": anon0, "rss_anon_end_B": anon1,
+        "rss_at_loop_start_B": int(mem_all[0, 0]) if m else None,
+        "fitted_from_s": round(float(t_w[0]), 1) if len(t_w) else None, "samples_fitted": int(use.sum()),
+        "cycles": s["cycles"], "overruns": s["overruns"], "skipped_slots": s["skipped_slots"],
+        "max_consecutive_overruns": s["max_consecutive_overruns"],
+        "overrun_storms_not_faulted": storms[0],
+        "events": len(events), "events_by_level": dict(by_level), "events_by_code": dict(by_code),
+        "final_state": bridge.state.name, "qp_failures": bridge.qp_failures_total,
+        "lateness_us": s["lateness_us"], "phases_us": s["phases_us"],
+        "recorder": rec_info, "settings": runner.applied_settings,
+    }

@@ -59,6 +59,19 @@ class UsageError(Exception):
         super().__init__(f"{flag}: {message}")
 
 
+def _minutes_arg(text: str) -> float:
+    """argparse type: minutes, a finite number in (0, config.DURATION_MAX_S / 60]."""
+    from .config import DURATION_MAX_S as hi
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of minutes, found {text!r}") from None
+    if not (math.isfinite(v) and 0.0 < v <= hi / 60.0):
+        raise argparse.ArgumentTypeError(f"expected minutes in (0, {hi / 60.0:g}], found {text}")
+    return v
+
+
 def _seconds_arg(text: str) -> float:
     """argparse type: seconds, a finite number in (0, config.DURATION_MAX_S] (the cap the
     configuration file puts on ``duration_s``)."""
@@ -242,6 +255,8 @@ def _bench(args) -> int:
 
     if args.what == "controller":
         out = bench.controller(steps=args.steps)
+    elif args.what == "soak":
+        out = bench.soak(minutes=args.minutes)
     else:
         out = bench.loop(seconds=args.seconds)
     print(json.dumps(out, indent=2))
@@ -268,9 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file")
     c.set_defaults(func=_check_config)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop"])
+    b.add_argument("what", choices=["controller", "loop", "soak"])
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
     b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
+    b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")
     b.set_defaults(func=_bench)
     return p
 
