@@ -59,31 +59,27 @@ class UsageError(Exception):
         super().__init__(f"{flag}: {message}")
 
 
-def _minutes_arg(text: str) -> float:
-    """argparse type: minutes, a finite number in (0, config.DURATION_MAX_S / 60]."""
-    from .config import DURATION_MAX_S as hi
+def _duration_arg(unit: str, per_second: float):
+    """argparse type: a finite duration in ``unit`` (``per_second`` units a second) in
+    (0, config.DURATION_MAX_S] (the cap the configuration file puts on ``duration_s``)."""
 
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of minutes, found {text!r}") from None
-    if not (math.isfinite(v) and 0.0 < v <= hi / 60.0):
-        raise argparse.ArgumentTypeError(f"expected minutes in (0, {hi / 60.0:g}], found {text}")
-    return v
+    def parse(text: str) -> float:
+        from .config import DURATION_MAX_S
+
+        hi = DURATION_MAX_S * per_second
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number of {unit}, found {text!r}") from None
+        if not (math.isfinite(v) and 0.0 < v <= hi):
+            raise argparse.ArgumentTypeError(f"expected {unit} in (0, {hi:g}], found {text}")
+        return v
+
+    return parse
 
 
-def _seconds_arg(text: str) -> float:
-    """argparse type: seconds, a finite number in (0, config.DURATION_MAX_S] (the cap the
-    configuration file puts on ``duration_s``)."""
-    from .config import DURATION_MAX_S as hi
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, found {text!r}") from None
-    if not (math.isfinite(v) and 0.0 < v <= hi):
-        raise argparse.ArgumentTypeError(f"expected seconds in (0, {hi:g}], found {text}")
-    return v
+_seconds_arg = _duration_arg("seconds", 1.0)
+_minutes_arg = _duration_arg("minutes", 1.0 / 60.0)
 
 
 def _steps_arg(text: str) -> int:
