@@ -257,27 +257,26 @@ def soak(minutes: float = 30.0, scenarios=SOAK_SCENARIOS, warmup_s: float = SOAK
 
 def _soak_one(name: str, seconds: float, warmup_s: float, sample_every_s: float, progress_every_s: float,
               period_s: float, record: bool, realtime: bool, stream) -> dict:
-    from sim_backends import scenarios as S
-
+    from . import assemble as A
+    from . import workcell as W
     from .clock import RealClock
     from .realtime import RealtimeSettings, fifo_permitted
     from .recorder import Recorder
     from .runtime import LoopConfig, Runner
-    from .teleop import Bridge, PairConfig, TeleopParams
+    from .teleop import Bridge
 
     clock = RealClock()
-    scn = S.build(name, opt=S.SimOptions(), period_s=period_s, clock=clock, t0=clock.now())
+    scn = A.build(W.load(W.shipped(name), {"loop.period_s": period_s}), clock=clock, t0=clock.now())
     script_s = scn.duration_s
     by_name = {m.name: m for m in scn.masters}
     players = []
     for spec in scn.pairs:
-        master = by_name[spec["master"]]
+        master = by_name[spec.master]
         if not hasattr(master, "operator"):
             raise ValueError(f"{name}: master {master.name} is not driven by a scripted operator")
-        master.operator = _PingPong(scn.operators[spec["name"]], script_s)
+        master.operator = _PingPong(scn.operators[spec.master], script_s)
         players.append(master.operator)
-    bridge = Bridge(scn.scene, scn.slaves, scn.masters, [PairConfig(**p) for p in scn.pairs],
-                    TeleopParams(period_s=period_s))
+    bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params)
     rec_info = None
     if record:
         bridge.recorder = Recorder(bridge, capacity=int(math.ceil(seconds / period_s)) + 16)

@@ -2,7 +2,7 @@
 
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
-  teleop-bridge check-config FILE
+  teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge bench controller|loop
 
 SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
@@ -64,7 +64,7 @@ def _duration_arg(unit: str, per_second: float):
     (0, config.DURATION_MAX_S] (the cap the configuration file puts on ``duration_s``)."""
 
     def parse(text: str) -> float:
-        from .config import DURATION_MAX_S
+        from .workcell import DURATION_MAX_S
 
         hi = DURATION_MAX_S * per_second
         try:
@@ -137,33 +137,42 @@ def _writable_file(flag: str, path) -> pathlib.Path:
     return p
 
 
-def _run(args) -> int:
-    from . import config as C
-    from .realtime import RealtimeSettings
+def _config_errors(exc) -> str:
+    """A ConfigError for the terminal: one line for one error, a count and a line each for more."""
+    errors = getattr(exc, "errors", None) or [exc]
+    if len(errors) == 1:
+        return f"teleop-bridge: configuration error: {exc}"
+    return f"teleop-bridge: {len(errors)} configuration errors:\n{exc}"
 
-    try:
-        cfg = C.load(args.config) if args.config else C.RunConfig()
-    except C.ConfigError as exc:
-        print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    # flag values were checked by the parser (a bad one exits EXIT_USAGE there)
-    if args.scenario:
-        cfg.scenario = args.scenario
+
+def _load_workcell(args):
+    """The workcell of ``run``: ``--config FILE`` or ``--scenario NAME`` (a shipped file, default
+    dvrk-priority), with the flags applied to the file and validated with it."""
+    from . import workcell as W
+
+    path = args.config if args.config else W.shipped(args.scenario or "dvrk-priority")
+    overrides = {}
     if args.beta is not None:
-        cfg.beta = args.beta
+        overrides["controller.beta"] = args.beta
     if args.duration is not None:
-        cfg.duration_s = args.duration
+        overrides["duration_s"] = args.duration
     if args.realtime:
-        cfg.realtime = True
+        overrides["realtime"] = True
+    return W.load(path, overrides)
+
+
+def _run(args) -> int:
+    from . import workcell as W
+
+    if args.config and args.scenario:
+        print("teleop-bridge: --config and --scenario: give one of them", file=sys.stderr)
+        return EXIT_USAGE
     try:
-        C.check_combination(cfg, f"{cfg.source} with the command-line options")
-    except C.ConfigError as exc:
-        print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
+        wc = _load_workcell(args)
+    except W.ConfigError as exc:
+        print(_config_errors(exc), file=sys.stderr)
         return EXIT_CONFIG
-    if cfg.realtime and cfg.loop.realtime == RealtimeSettings():
-        # No [loop.realtime] section: use the settings that hold 1 kHz on these machines; each
-        # is applied only when permitted (a log line says which were not).
-        cfg.loop.realtime = RealtimeSettings.recommended()
+    name = wc.name or pathlib.Path(args.config).stem
 
     # Every output place is checked before the run: a run must not end with nowhere to put it.
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -171,7 +180,7 @@ def _run(args) -> int:
         out_root = _writable_dir("--out", args.out)
         summary_path = _writable_file("--summary", args.summary) if args.summary else None
         plots_dir = _writable_dir("--plots", args.plots) if args.plots else None
-        out_dir = _writable_dir("--out", out_root / f"{stamp}-{cfg.scenario}")
+        out_dir = _writable_dir("--out", out_root / f"{stamp}-{name}")
     except UsageError as exc:
         print(f"teleop-bridge: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -182,20 +191,18 @@ def _run(args) -> int:
     from .event_file import EventFileWriter
     from .plots import plot_run
     from .runtime import SignalStop
-    from .scenario_run import run_scenario, summary_table
+    from .scenario_run import run_workcell, summary_table
 
-    mode = "real clock" if cfg.realtime else "simulated time"
-    beta_txt = f" beta {cfg.beta}" if cfg.beta is not None else ""
-    print(f"teleop-bridge: scenario {cfg.scenario}{beta_txt}, {mode}; outputs in {out_dir}/", file=sys.stderr)
+    mode = "real clock" if wc.realtime else "simulated time"
+    beta_txt = f" beta {wc.controller.beta}" if wc.controller.beta is not None else ""
+    print(f"teleop-bridge: workcell {name}{beta_txt}, {mode}; outputs in {out_dir}/", file=sys.stderr)
     # SIGTERM/SIGINT stop the run in order until the outputs are written (the previous handlers
     # are back afterwards). The events file is written by its own thread, started here, before
     # the run applies the real-time settings (a thread inherits the FIFO policy and CPU).
     with SignalStop() as stop:
         writer = EventFileWriter(events_path.open("w"))
         try:
-            res = run_scenario(cfg.scenario, beta=cfg.beta, duration=cfg.duration_s, realtime=cfg.realtime,
-                               loop=cfg.loop, sim=cfg.sim, controller=cfg.controller, teleop=cfg.teleop,
-                               progress=None if args.quiet else _progress_printer(), on_event=writer.put,
+            res = run_workcell(wc, progress=None if args.quiet else _progress_printer(), on_event=writer.put,
                                stop=stop)
         finally:
             writer_done = writer.close()
@@ -234,16 +241,55 @@ def _run(args) -> int:
 
 
 def _check_config(args) -> int:
-    from . import config as C
+    from . import assemble as A
+    from . import workcell as W
+    from .watchdogs import describe_violations, fixture_violations
 
     try:
-        cfg = C.load(args.file)
-    except C.ConfigError as exc:
-        print(f"teleop-bridge: configuration error: {exc}", file=sys.stderr)
+        wc = W.load(args.file)
+        scene = A.build_scene(wc)
+    except W.ConfigError as exc:
+        print(_config_errors(exc), file=sys.stderr)
         return EXIT_CONFIG
-    print(f"{args.file}: ok (scenario {cfg.scenario}, period {cfg.loop.period_s * 1e3:g} ms, "
-          f"driver {cfg.sim.driver}, {'real clock' if cfg.realtime else 'simulated time'})")
-    return 0
+    simulated = [i for i, r in enumerate(wc.robots) if r.placement is not None]
+    if simulated:
+        found = fixture_violations(scene.constraints, scene.kins, scene.q0)
+        if found:
+            print(f"teleop-bridge: configuration error: {args.file}: robots: a simulated robot starts in a "
+                  f"fixture: {describe_violations(found)}", file=sys.stderr)
+            return EXIT_CONFIG
+    print(workcell_table(wc, args.file))
+    return EXIT_OK
+
+
+def workcell_table(wc, source) -> str:
+    """A short table of a workcell: robots, masters, pairs, constraints."""
+    lines = [f"{source}: ok: workcell {wc.name or '(unnamed)'}, period {wc.loop.period_s * 1e3:g} ms, "
+             f"{'real clock' if wc.realtime else 'simulated time'}", ""]
+    lines.append(f"{'robot':<14}{'model':<16}{'driver':<12}")
+    for r in wc.robots:
+        model = r.model if isinstance(r.model, str) else f"urdf {pathlib.Path(r.model.urdf).name}"
+        lines.append(f"{r.name:<14}{model:<16}{r.device.driver:<12}")
+    lines.append("")
+    lines.append(f"{'master':<14}{'driver':<12}{'operator':<28}")
+    for m in wc.masters:
+        lines.append(f"{m.name:<14}{m.device.driver:<12}{m.operator.script if m.operator else '-':<28}")
+    lines.append("")
+    lines.append(f"{'pair':<14}{'master':<10}{'robot':<10}{'scale':>8}{'force max N':>13}")
+    for p in wc.pairs:
+        lines.append(f"{p.name or p.robot:<14}{p.master:<10}{p.robot:<10}{p.scale:>8.4g}{p.force_max:>13.4g}")
+    lines.append("")
+    lines.append(f"{'constraint':<24}{'kind':<14}{'robots':<16}{'d_safe mm':>10}")
+    for f in wc.constraints:
+        robots = f.robot if hasattr(f, "robot") else ", ".join(f.robots)
+        d = getattr(f, "d_safe", getattr(f, "radius", None))
+        d_txt = "-" if d is None else f"{d * 1e3:.3f}" + (" (r)" if f.kind == "entry_sphere" else "")
+        lines.append(f"{f.name or robots + '/joint_limits':<24}{f.kind:<14}{robots:<16}{d_txt:>10}")
+    listed = {f.robot for f in wc.constraints if f.kind == "joint_limits"}
+    for r in wc.robots:
+        if r.name not in listed:
+            lines.append(f"{r.name + '/joint_limits':<24}{'joint_limits':<14}{r.name:<16}{'-':>10}")
+    return "\n".join(lines)
 
 
 def _bench(args) -> int:
@@ -264,8 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("run", help="run the bridge (default: scenario dvrk-priority, beta 0.5, simulated)")
-    r.add_argument("--config", help="TOML configuration file (see deploy/examples/)")
-    r.add_argument("--scenario", choices=["dvrk-priority", "infant-peg-transfer"])
+    from .workcell import shipped_names
+
+    r.add_argument("--config", help="workcell file (TOML; see deploy/configs/ and docs/configuration.md)")
+    r.add_argument("--scenario", choices=shipped_names(), help="a shipped workcell, deploy/configs/NAME.toml")
     r.add_argument("--beta", type=_beta_arg, help="robot priority weight in (0, 1) (Table I: 0.5, 0.99, 0.01)")
     r.add_argument("--duration", type=_seconds_arg,
                    help="seconds to run, at most 86400 (default: the scenario's script)")

@@ -30,6 +30,7 @@ class Code(str, enum.Enum):
     ENABLED = "enabled"
     DISABLED = "disabled"
     ENABLE_TIMEOUT = "enable_timeout"
+    START_IN_FIXTURE = "start_in_fixture"   # a robot already inside a restricted zone / outside a safe one
     STATE_COMMAND = "state_command"
     STOP_REQUESTED = "stop_requested"   # the run was asked to stop (SIGTERM, SIGINT)
     SHUTDOWN = "shutdown"               # the last event of a run: devices shut down

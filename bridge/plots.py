@@ -44,7 +44,38 @@ def plot_run(res, out_dir: str | pathlib.Path) -> list[pathlib.Path]:
         return []
     if res.scenario.name == "dvrk-priority":
         return [_dvrk_fig3(res, out / "fig3_trajectories_force.png"), _dvrk_shafts(res, out / "shaft_distance.png")]
-    return [_infant_fig6(res, out / "fig6_entry_sphere.png"), _infant_fig7(res, out / "fig7_cuboid_walls.png")]
+    if res.scenario.name == "infant-peg-transfer":
+        return [_infant_fig6(res, out / "fig6_entry_sphere.png"), _infant_fig7(res, out / "fig7_cuboid_walls.png")]
+    return [_fixtures(res, out / "fixtures.png")]
+
+
+def _fixtures(res, path):
+    """Any workcell: each fixture's distance (reported rows) against its limit, and the tool paths."""
+    b, m = res.bridge, res.metrics
+    t = _t(res)
+    fig, (ax, axp) = plt.subplots(1, 2, figsize=(12, 4.5))
+    row = 0
+    for c in b.qp.constraints:
+        for r in range(c.rows):
+            if c.reported_rows is None or r in c.reported_rows:
+                line, = ax.plot(t, m["dist"][:, row] * 1e3, lw=0.9, label=c.names[r])
+                ax.axhline(c.d_safe * 1e3, color=line.get_color(), ls="--", lw=0.7)
+            row += 1
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("distance (mm); dashed: d_safe or radius")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("virtual fixtures, from the encoders")
+    tips = m["tips"] * 1e3
+    for i, k in enumerate(b.kins):
+        axp.plot(tips[:, i, 0], tips[:, i, 1], lw=1.0, label=k.name)
+    axp.set_xlabel("x (mm)")
+    axp.set_ylabel("y (mm)")
+    axp.set_aspect("equal", adjustable="datalim")
+    axp.grid(alpha=0.3)
+    axp.legend(fontsize=7)
+    axp.set_title("tool tips seen from above")
+    return _save(fig, path)
 
 
 def _dvrk_fig3(res, path):

@@ -1,4 +1,4 @@
-"""Run a simulated scenario through the bridge and summarise it (``teleop-bridge run``)."""
+"""Run a workcell through the bridge and summarise it (``teleop-bridge run``)."""
 from __future__ import annotations
 
 import math
@@ -6,59 +6,83 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_backends import scenarios as S
-
+from . import assemble as A
+from . import workcell as W
 from .clock import RealClock, SimClock
+from .realtime import RealtimeSettings
 from .recorder import Recorder, constraint_summary, joint_limit_summary, summarize_series
 from .runtime import SIM_START_S, LoopConfig, Runner
-from .teleop import Bridge, PairConfig, TeleopParams, TeleopState
+from .teleop import Bridge, TeleopState
+
+SCRIPT_LEAD_S = 0.05   # s, the scripts start this long after the clock's start
 
 
 @dataclass
 class RunResult:
-    scenario: S.Scenario
+    scenario: A.System
     bridge: Bridge
     stats: object
     summary: dict
     metrics: dict
 
 
-def run_scenario(name: str, beta: float | None = None, duration: float | None = None, realtime: bool = False,
-                 loop: LoopConfig | None = None, sim: S.SimOptions | None = None, controller: dict | None = None,
-                 teleop: dict | None = None, progress=None, on_event=None, stop=None) -> RunResult:
-    """Build scenario ``name``, run it on the simulated (or real) clock, summarise from encoders.
+def loop_config(wc: W.Workcell) -> LoopConfig:
+    """The loop of a workcell: its period and overrun limit; on the real clock its
+    ``[loop.realtime]`` settings, or the recommended ones when there is no such table."""
+    lp = wc.loop
+    if lp.realtime is not None:
+        rt = RealtimeSettings(**lp.realtime.model_dump())
+    elif wc.realtime:
+        rt = RealtimeSettings.recommended()
+    else:
+        rt = RealtimeSettings()
+    return LoopConfig(period_s=lp.period_s, overrun_fault_count=lp.overrun_fault_count, realtime=rt,
+                      simulated=not wc.realtime)
+
+
+def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None) -> RunResult:
+    """Build workcell ``wc``, run it on the simulated (or, with ``realtime``, the real) clock, and
+    summarise it from the encoders.
 
     ``stop``: a ``runtime.SignalStop`` (or anything with ``attach(masters, now, heartbeat)`` and a
     ``should_stop`` call): it is given the masters and ends the loop when it says so; the summary's
     ``loop.stopped_by`` is its reason (None for a run that ran its duration)."""
-    loop = loop or LoopConfig()
-    loop.simulated = not realtime
-    clock = RealClock() if realtime else SimClock(start=SIM_START_S)
-    kw = dict(opt=sim or S.SimOptions(), period_s=loop.period_s, clock=clock, t0=clock.now() + 0.05)
-    if beta is not None:
-        kw["beta"] = beta
-    for key, val in (controller or {}).items():
-        kw[key] = val
-    scn = S.build(name, **kw)
-    if duration is None:
-        duration = scn.duration_s
-    params = TeleopParams(period_s=loop.period_s, **(teleop or {}))
-    bridge = Bridge(scn.scene, scn.slaves, scn.masters, [PairConfig(**p) for p in scn.pairs], params,
-                    on_event=on_event)
+    loop = loop_config(wc)
+    clock = RealClock() if wc.realtime else SimClock(start=SIM_START_S)
+    t0 = clock.now() + SCRIPT_LEAD_S
+    scn = A.build(wc, clock=clock, t0=t0)
+    duration = scn.duration_s
+    bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params, on_event=on_event)
     bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
     runner = Runner(bridge, loop, clock)
     if stop is not None:
         stop.attach([pr.master for pr in bridge.pairs], clock.now, lambda: bridge.heartbeat)
     # the scripts start at t0; start the loop there too so operator time and run time agree
-    clock.sleep_until(kw["t0"])
+    clock.sleep_until(t0)
     stats = runner.run(duration, progress=progress, should_stop=stop)
     metrics = bridge.recorder.encoder_metrics(bridge)
-    summary = summarize(scn, bridge, stats, metrics, duration, realtime)
+    summary = summarize(scn, bridge, stats, metrics, duration, wc.realtime)
     summary["loop"]["stopped_by"] = runner.stop_reason
     return RunResult(scn, bridge, stats, summary, metrics)
 
 
-def summarize(scn: S.Scenario, b: Bridge, stats, metrics: dict, duration: float, realtime: bool) -> dict:
+def run_scenario(name: str, overrides: dict | None = None, *, beta: float | None = None,
+                 duration: float | None = None, realtime: bool = False, progress=None, on_event=None,
+                 stop=None) -> RunResult:
+    """Run the shipped workcell ``deploy/configs/NAME.toml`` with dotted-key ``overrides``
+    (``{"controller.beta": 0.99}``) validated with the file; ``beta``, ``duration`` and
+    ``realtime`` are shortcuts for the command-line options."""
+    ov = dict(overrides or {})
+    if beta is not None:
+        ov["controller.beta"] = beta
+    if duration is not None:
+        ov["duration_s"] = duration
+    if realtime:
+        ov["realtime"] = True
+    return run_workcell(W.load(W.shipped(name), ov), progress=progress, on_event=on_event, stop=stop)
+
+
+def summarize(scn: A.System, b: Bridge, stats, metrics: dict, duration: float, realtime: bool) -> dict:
     rec = b.recorder
     n = rec.n
     s = stats.summary()
@@ -118,9 +142,14 @@ def summary_table(summary: dict) -> str:
         t = r["tracking_error_mm"]
         lines.append(f"{name:<10}{_f(t['max']):>20}{_f(t['rms']):>10}{_f(t['final']):>10}")
     lines.append("")
-    lines.append(f"{'constraint':<28}{'min distance':>14}{'d_safe':>9}{'max violation':>15}  (mm)")
+    lines.append(f"{'constraint':<28}{'closest':>14}{'limit':>9}{'max violation':>15}  (mm; restricted zone: "
+                 "min distance vs d_safe, safe zone: max distance vs radius)")
     for name, c in summary["constraints"].items():
-        lines.append(f"{name:<28}{c['min_distance_mm']:>14.3f}{c['d_safe_mm']:>9.3f}{c['max_violation_mm']:>15.5f}")
+        if c["zone"] == "safe":
+            closest, limit = "max " + format(c["max_distance_mm"], ".3f"), "r " + format(c["d_safe_mm"], ".3f")
+        else:
+            closest, limit = "min " + format(c["min_distance_mm"], ".3f"), format(c["d_safe_mm"], ".3f")
+        lines.append(f"{name:<28}{closest:>14}{limit:>9}{c['max_violation_mm']:>15.5f}")
     for name, c in summary["joint_limits"].items():
         lines.append(f"{name:<28}{'margin ' + format(c['min_margin'], '.4f'):>14}{'':>9}{c['max_violation']:>15.5f}")
     lines.append("")

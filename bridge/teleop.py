@@ -405,6 +405,11 @@ class Bridge:
         for i, snap in enumerate(self.slave_snaps):
             self.q_cmd[i] = np.array(snap.position, dtype=float)
             self.qdot[i][:] = 0.0
+        found = WD.fixture_violations(self.qp.constraints, self.kins, self.q_cmd)
+        if found:
+            self.fault("bridge", Code.START_IN_FIXTURE, "not enabling: " + WD.describe_violations(found)
+                       + "; move the robot out by hand and enable again")
+            return
         for i, k in enumerate(self.kins):
             k.update(self.q_cmd[i])
             self.t_d[i], self.r_d[i] = k.t.copy(), k.r.copy()

@@ -164,3 +164,43 @@ def master_jump(prev_position: np.ndarray | None, prev_stamp: float, snap: Maste
         return (f"master moved {step * 1e3:.1f} mm in {dt * 1e3:.1f} ms ({step / dt:.2f} m/s, "
                 f"limit {lim.master_speed_m_s:g} m/s)")
     return None
+
+
+def fixture_violations(constraints, kins, q) -> list[tuple[str, float, float, str]]:
+    """The fixture rows that joints ``q`` (one array per robot) already violate: (row name,
+    distance m, d_safe m, zone), for the check before enabling (a robot inside a restricted zone
+    or outside a safe zone is reported by name and distance, and the bridge does not enable).
+    Works on copies: the QP's constraints and kinematics are left as they are."""
+    import copy
+
+    from controllers.constraints import RESTRICTED, JointLimits
+
+    kins = [k.clone() for k in kins]
+    cols, start = [], 0
+    for k, qi in zip(kins, q):
+        k.update(np.asarray(qi, dtype=float))
+        cols.append(slice(start, start + k.n))
+        start += k.n
+    out = []
+    for c in constraints:
+        if isinstance(c, JointLimits):
+            continue
+        probe = copy.deepcopy(c)
+        probe.bind(cols)
+        W, w, dist = np.zeros((c.rows, start)), np.zeros(c.rows), np.full(c.rows, np.nan)
+        probe.evaluate(kins, W, w, dist)
+        for r in range(c.rows):
+            if (c.reported_rows is not None and r not in c.reported_rows) or not math.isfinite(dist[r]):
+                continue
+            if (dist[r] < c.d_safe) if c.zone == RESTRICTED else (dist[r] > c.d_safe):
+                out.append((c.names[r], float(dist[r]), c.d_safe, c.zone))
+    return out
+
+
+def describe_violations(found) -> str:
+    """One line naming each violated fixture row and its distance against d_safe (mm)."""
+    parts = []
+    for name, d, d_safe, zone in found:
+        rel = "inside the restricted zone" if zone == "restricted" else "outside the safe zone"
+        parts.append(f"{name} {rel} (distance {d * 1e3:.3f} mm, d_safe {d_safe * 1e3:.3f} mm)")
+    return "; ".join(parts)

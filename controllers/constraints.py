@@ -191,7 +191,8 @@ class PointPlane(Constraint):
         self.plane_velocity = np.zeros((self.rows, 3))
         if plane_names is None:
             plane_names = [f"{i}" for i in range(self.rows)]
-        self.names = [f"{name}/{p}" for p in plane_names]
+        # a plane named None is the constraint's own name (one plane, as a workcell file names it)
+        self.names = [name if p is None else f"{name}/{p}" for p in plane_names]
 
     @property
     def plane_velocity(self) -> np.ndarray:

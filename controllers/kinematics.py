@@ -44,8 +44,9 @@ def joint_types(model: pin.Model) -> list[str]:
 class RobotKinematics:
     """Kinematics of one robot at its place in the world (see module docstring)."""
 
-    def __init__(self, name: str, model_name: str, base: np.ndarray | None = None):
+    def __init__(self, name: str, model_name: "str | models.ModelSpec", base: np.ndarray | None = None):
         model, spec = models.load(model_name)
+        model_name = spec.name
         if model.nq != model.nv:
             raise ValueError(f"{model_name}: only 1-DOF joints are supported")
         if base is not None:

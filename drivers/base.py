@@ -212,18 +212,33 @@ class MasterDevice(Device):
         return super().write(now, command)
 
 
-# Driver registry: drivers are chosen by name in configuration (driver = "mock" | "sim" | ...).
+# Driver registry: drivers are chosen by name in configuration (driver = "mock" | "sim" | ...),
+# each with the schema of its settings (``drivers.settings.DriverSettings``).
 _REGISTRY: dict[tuple[str, str], type] = {}
+_SETTINGS: dict[tuple[str, str], type] = {}
 
 
-def register(kind: str, driver: str):
-    """Class decorator: make ``cls`` constructible as ``create(kind, driver, ...)``."""
+def register(kind: str, driver: str, settings: type | None = None):
+    """Class decorator: make ``cls`` constructible as ``create(kind, driver, ...)``; ``settings``
+    is the pydantic model of its configuration table (``drivers.settings.DriverSettings``)."""
 
     def deco(cls):
         _REGISTRY[(kind, driver)] = cls
+        if settings is not None:
+            _SETTINGS[(kind, driver)] = settings
         return cls
 
     return deco
+
+
+def driver_names(kind: str) -> list[str]:
+    """The registered drivers of ``kind`` ('slave' or 'master') that have a settings schema."""
+    return sorted(d for k, d in _SETTINGS if k == kind)
+
+
+def settings_model(kind: str, driver: str) -> type:
+    """The settings model of a registered driver (KeyError if there is none)."""
+    return _SETTINGS[(kind, driver)]
 
 
 def create(kind: str, driver: str, **kwargs) -> Device:

@@ -23,9 +23,10 @@ import bisect
 import math
 from collections import deque
 from dataclasses import dataclass, fields, replace
-from typing import Any, Callable, Iterable, Mapping, NamedTuple, Protocol, Sequence
+from typing import Annotated, Any, Callable, ClassVar, Iterable, Literal, Mapping, NamedTuple, Protocol, Sequence
 
 import numpy as np
+from pydantic import Field
 
 from drivers.base import (
     DeviceStatus,
@@ -40,6 +41,7 @@ from drivers.base import (
     all_finite,
     register,
 )
+from drivers.settings import DriverSettings
 
 __all__ = [
     "FAULT_KINDS",
@@ -380,7 +382,37 @@ class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
         raise NotImplementedError
 
 
-@register("slave", "mock")
+
+# --------------------------------------------------------------------------- configuration
+# Heartbeat of the emulated slaves (the dVRK FPGA's 30 ms servo watchdog) and the periods the
+# emulated devices serve: at most a sixth of the heartbeat, so that a few late cycles do not trip
+# it, and at most 5 ms for the controller's discrete-time VFI: at 10 ms the infant workcell's entry
+# sphere was crossed by 0.08 mm (eta_d 1/s) to 4.7 mm (50/s); at 5 ms by 0.015 mm at most
+# (measured, tests/test_workcell.py).
+EMULATED_HEARTBEAT_S = 0.03
+EMULATED_PERIOD_RANGE_S = (1e-4, 0.005)
+EMULATED_MAX_FORCE_N = 40.0   # N, the largest force an emulated master takes
+
+
+class MockSlaveSettings(DriverSettings):
+    """``driver = "mock"``: an ideal slave (position = the last setpoint). Simulated: the robot's
+    ``placement`` gives its initial joints."""
+
+    period_range_s: ClassVar[tuple[float, float]] = EMULATED_PERIOD_RANGE_S
+    simulated: ClassVar[bool] = True
+    driver: Literal["mock"]
+    watchdog_s: Annotated[float, Field(gt=0.0, le=0.1)] = EMULATED_HEARTBEAT_S
+
+
+class MockMasterSettings(DriverSettings):
+    """``driver = "mock"``: a master whose pose is the scripted hand's, exactly (no spring)."""
+
+    period_range_s: ClassVar[tuple[float, float]] = EMULATED_PERIOD_RANGE_S
+    simulated: ClassVar[bool] = True
+    driver: Literal["mock"]
+    max_force_n: Annotated[float, Field(gt=0.0, le=EMULATED_MAX_FORCE_N)] = EMULATED_MAX_FORCE_N
+
+@register("slave", "mock", settings=MockSlaveSettings)
 class MockSlave(EmulatedSlave):
     """Ideal slave: position = last accepted setpoint (applied at once), velocity = its feed-forward.
 
@@ -534,7 +566,7 @@ def _fixed_pose(t: float) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros(3), np.array(IDENTITY_QUATERNION)
 
 
-@register("master", "mock")
+@register("master", "mock", settings=MockMasterSettings)
 class ScriptedMaster(EmulatedMaster):
     """Master whose pose follows ``trajectory(t) -> (position (3,) m, quaternion (4,) w,x,y,z)``.
 

@@ -16,21 +16,26 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from typing import Annotated, Any, ClassVar, Iterable, Literal, Sequence
 
 import numpy as np
 from controllers.quaternion import to_matrix
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
+from pydantic import Field
+
 from drivers.base import register
 from drivers.mock import (
     DEFAULT_HISTORY_LEN,
+    EMULATED_MAX_FORCE_N,
+    EMULATED_PERIOD_RANGE_S,
     IDENTITY_QUATERNION,
     ButtonScript,
     ButtonState,
     ConsumingClock,
     EmulatedMaster,
 )
+from drivers.settings import DriverSettings
 
 __all__ = ["Waypoint", "ScriptedOperator", "SimMaster", "slerp"]
 
@@ -220,7 +225,17 @@ class ScriptedOperator:
         return self.buttons_script.state(t)
 
 
-@register("master", "sim")
+class SimMasterSettings(DriverSettings):
+    """``driver = "sim"``: a handle held by the master's scripted ``operator`` through a spring
+    (``[sim] hand_stiffness``): the operator feels the forces and gives way to them."""
+
+    period_range_s: ClassVar[tuple[float, float]] = EMULATED_PERIOD_RANGE_S
+    simulated: ClassVar[bool] = True
+    driver: Literal["sim"]
+    max_force_n: Annotated[float, Field(gt=0.0, le=EMULATED_MAX_FORCE_N)] = EMULATED_MAX_FORCE_N
+
+
+@register("master", "sim", settings=SimMasterSettings)
 class SimMaster(EmulatedMaster):
     """Master handle held by a ``ScriptedOperator``'s hand through a spring (``hand_stiffness`` N/m).
 

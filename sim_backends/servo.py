@@ -20,12 +20,26 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Sequence
+from typing import Annotated, ClassVar, Literal, Sequence
 
 import numpy as np
 
+from pydantic import Field
+
 from drivers.base import register
-from drivers.mock import DEFAULT_HISTORY_LEN, ConsumingClock, EmulatedSlave
+from drivers.mock import DEFAULT_HISTORY_LEN, EMULATED_HEARTBEAT_S, EMULATED_PERIOD_RANGE_S, ConsumingClock, EmulatedSlave
+from drivers.settings import DriverSettings
+
+
+class SimSlaveSettings(DriverSettings):
+    """``driver = "sim"``: the servo model of ``[sim]`` (bandwidth, delay, quantization, hard stops
+    beyond the model limits). Simulated: the robot's ``placement`` gives its initial joints."""
+
+    period_range_s: ClassVar[tuple[float, float]] = EMULATED_PERIOD_RANGE_S
+    simulated: ClassVar[bool] = True
+    driver: Literal["sim"]
+    watchdog_s: Annotated[float, Field(gt=0.0, le=0.1)] = EMULATED_HEARTBEAT_S
+
 
 __all__ = ["SimSlave", "servo_step"]
 
@@ -44,7 +58,7 @@ def servo_step(q: np.ndarray, qd: np.ndarray, r: np.ndarray, v: np.ndarray, omeg
     return offset + (x0 + c * dt) * decay, (qd - omega * c * dt) * decay
 
 
-@register("slave", "sim")
+@register("slave", "sim", settings=SimSlaveSettings)
 class SimSlave(EmulatedSlave):
     """Slave arm simulated by critically damped joint servos with delay, quantization and hard stops.
 

@@ -8,3 +8,28 @@ from hypothesis import settings
 settings.register_profile("ci", derandomize=True, deadline=None)
 settings.register_profile("explore", deadline=None, max_examples=2000)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+import pathlib  # noqa: E402
+
+CONFIGS = pathlib.Path(__file__).resolve().parent.parent / "deploy" / "configs"
+
+
+def shipped_variant(tmp_path, name: str, replace: dict | None = None, append: str = "") -> pathlib.Path:
+    """A copy of the shipped workcell ``deploy/configs/NAME.toml`` in ``tmp_path`` with each
+    ``old -> new`` text replacement made (each must occur) and ``append`` added at the end."""
+    text = (CONFIGS / f"{name}.toml").read_text()
+    for old, new in (replace or {}).items():
+        assert old in text, f"{old!r} not in {name}.toml"
+        text = text.replace(old, new)
+    path = tmp_path / f"{name}-variant.toml"
+    path.write_text(text + append)
+    return path
+
+
+# The dVRK workcell at a 5 ms period (200 Hz) and 100 overruns in a row before the storm fault:
+# for the tests that are about the real clock or signals, not about holding 1 kHz on a shared VM
+# (there a 1 kHz run often overruns for tens of cycles in a row while other jobs run).
+SLOW_REAL_CLOCK = {"period_s = 0.001                # 1 kHz": "period_s = 0.005",
+                   "overrun_fault_count = 10": "overrun_fault_count = 100",
+                   "master_timeout_s = 0.003": "master_timeout_s = 0.015",
+                   "slave_timeout_s = 0.003": "slave_timeout_s = 0.015"}

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from bridge import cli
+from conftest import SLOW_REAL_CLOCK, shipped_variant
 from bridge import runtime as RT
 from bridge.event_file import EventFileWriter
 from bridge.events import Code, Event, Level
@@ -29,7 +30,7 @@ START_TIMEOUT_S = 120.0   # building the scene and enabling, on a loaded 2-core 
 EXIT_TIMEOUT_S = 60.0
 # The signal tests are about signals: on these shared VMs a real-clock run can end in an overrun
 # storm (FAULT, exit 4), so that watchdog is set out of reach here; the rest is the default.
-RT_CONFIG = "realtime = true\n\n[loop]\noverrun_fault_count = 10000\n"
+# (conftest.SLOW_REAL_CLOCK: the dVRK workcell at 200 Hz, 100 overruns in a row before the storm fault)
 
 
 def _lines(path):
@@ -41,8 +42,7 @@ class _Run:
     """`teleop-bridge run --realtime --duration 30` in a subprocess, stdout/stderr to files."""
 
     def __init__(self, tmp_path):
-        cfg = tmp_path / "rt.toml"
-        cfg.write_text(RT_CONFIG)
+        cfg = shipped_variant(tmp_path, "dvrk-priority", SLOW_REAL_CLOCK)
         self.out = tmp_path / "out"
         self.err_path = tmp_path / "stderr.txt"
         self.out_path = tmp_path / "stdout.txt"
@@ -324,14 +324,15 @@ def test_an_event_file_that_fails_is_reported_not_raised():
 
 # ---------------------------------------------------------------- exit status (finding 7)
 def test_a_run_that_ends_in_fault_exits_4_with_its_outputs(tmp_path, capsys):
-    """A loop period too long for the slaves' 30 ms heartbeat watchdog: deterministic FAULT in
-    simulated time. Exit 4, the outputs are written anyway and say why."""
-    cfg = tmp_path / "slow.toml"
-    cfg.write_text("[loop]\nperiod_s = 0.05\n")
+    """The right tool starts inside a restricted zone (the board plane moved up to 20 mm, the tip
+    is at 10 mm): the bridge does not enable, a deterministic FAULT in simulated time. Exit 4, the
+    outputs are written anyway and say why."""
+    cfg = shipped_variant(tmp_path, "dvrk-priority", {"offset = 0.0 ": "offset = 0.02 "})
     rc = cli.main(["run", "--config", str(cfg), "--duration", "2", "--quiet", "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err
     assert rc == cli.EXIT_FAULT == 4, err
-    assert "the run ended in FAULT (left: slave reports FAULT" in err and "heartbeat" in err
+    assert "the run ended in FAULT (bridge: not enabling: board inside the restricted zone" in err, err
+    assert "distance -10.000 mm, d_safe 2.000 mm" in err
     d = next((tmp_path / "out").iterdir())
     s = json.loads((d / "summary.json").read_text())
     assert s["final_state"] == "FAULT" and s["faults"]

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from bridge import cli
+from conftest import SLOW_REAL_CLOCK, shipped_variant
 from bridge.clock import SimClock
 from bridge.recorder import Recorder, joint_limit_summary
 from bridge.runtime import LoopConfig, Runner
@@ -19,16 +20,18 @@ from bridge.teleop import Bridge, PairConfig, TeleopParams, TeleopState
 from controllers import constraints as C
 from controllers import quaternion as Q
 from sim_backends.operator import ScriptedOperator, SimMaster, Waypoint
-from sim_backends.scenarios import SimOptions, dvrk_priority, hard_stops
+from bridge.assemble import SimOptions, build, hard_stops
+from bridge import workcell as W
 from sim_backends.scenes import dvrk_scene
 from sim_backends.servo import SimSlave
 
 HOLD_S = 3.0  # the left operator's push at the last peg (the full run holds 5 s)
+INFANT_ONE_TRANSFER = {"masters[0].operator.transfers": 1, "masters[1].operator.transfers": 1}
 
 
 @pytest.fixture(scope="module")
 def dvrk_runs():
-    return {beta: run_scenario("dvrk-priority", beta=beta, controller={"hold_s": HOLD_S})
+    return {beta: run_scenario("dvrk-priority", {"masters[0].operator.hold_s": HOLD_S}, beta=beta)
             for beta in (0.5, 0.99, 0.01)}
 
 
@@ -52,7 +55,7 @@ def test_dvrk_beta_splits_the_final_tracking_errors(dvrk_runs, beta):
     frac_left = left / (left + right)
     assert abs(frac_left - (1.0 - beta)) <= 0.15, (left, right)
     assert s["constraints"]["shaft_shaft"]["max_violation_mm"] <= 0.05
-    board = s["constraints"]["right/board/+z"]
+    board = s["constraints"]["board"]
     assert board["max_violation_mm"] <= 0.05
     assert board["min_distance_mm"] <= board["d_safe_mm"] + 0.05  # the right tool pressed the board
     assert all(j["max_violation"] == 0.0 for j in s["joint_limits"].values())
@@ -85,7 +88,7 @@ def test_dvrk_right_tool_presses_the_board_and_rests_at_d_safe(dvrk_runs, beta):
     m, rec, meta = res.metrics, res.bridge.recorder, res.scenario.meta
     t = m["t"] - m["t"][0]                                    # script time (the loop starts with the scripts)
     t_press, t_release = meta["board_press"]["pressing_s"]
-    col, plane = _row(res, "right/board/+z")
+    col, plane = _row(res, "board")
     d_safe, board = plane.d_safe, m["dist"][:, col]
     pressing = (t >= t_press + 1.0) & (t < t_release)        # after the VFI's approach (eta_d = 5/s)
     assert pressing.sum() > 900
@@ -185,7 +188,7 @@ def test_joint_limit_overshoot_shows_in_the_encoder_summary():
 
 def test_scenario_servos_have_hard_stops_beyond_the_model_limits():
     opt = SimOptions(hard_stop_margin_rad=0.03, hard_stop_margin_m=0.002)
-    scn = dvrk_priority(opt=opt)
+    scn = build(W.load(W.shipped("dvrk-priority"), {"sim.hard_stop_margin_rad": 0.03, "sim.hard_stop_margin_m": 0.002}))
     for k, slave in zip(scn.scene.kins, scn.slaves):
         margin = np.where(np.array(k.joint_types) == "P", 0.002, 0.03)
         assert np.allclose(slave.q_min, k.q_min - margin) and np.allclose(slave.q_max, k.q_max + margin)
@@ -197,7 +200,7 @@ def test_scenario_servos_have_hard_stops_beyond_the_model_limits():
 
 @pytest.fixture(scope="module")
 def infant_run():
-    return run_scenario("infant-peg-transfer", controller={"transfers": 1})
+    return run_scenario("infant-peg-transfer", INFANT_ONE_TRANSFER)
 
 
 def test_infant_peg_transfer_keeps_entry_spheres_and_cuboids(infant_run):
@@ -220,9 +223,9 @@ def test_infant_peg_transfer_keeps_entry_spheres_and_cuboids(infant_run):
 def test_plain_vfi_leaks_through_the_entry_sphere_and_compensation_fixes_it():
     """Why the drift compensation exists: the plain discrete-time VFI lets the shaft drift out of
     the entry sphere by a fraction of a millimetre (the paper measured 0.5 mm on hardware)."""
-    plain = run_scenario("infant-peg-transfer", controller={"transfers": 1, "drift_compensation": False},
+    plain = run_scenario("infant-peg-transfer", {**INFANT_ONE_TRANSFER, "controller.drift_compensation": False},
                          duration=8.0)
-    comp = run_scenario("infant-peg-transfer", controller={"transfers": 1}, duration=8.0)
+    comp = run_scenario("infant-peg-transfer", INFANT_ONE_TRANSFER, duration=8.0)
     worst = lambda r: max(r.summary["constraints"][f"{s}/entry_sphere"]["max_violation_mm"]  # noqa: E731
                           for s in ("left", "right"))
     assert worst(plain) > 0.1
@@ -264,16 +267,15 @@ def test_cli_rejects_bad_arguments_clearly(argv, message, capsys):
 
 
 def test_cli_realtime_run_on_the_real_clock(tmp_path):
-    # On the shared 2-core VMs the first cycles on the real clock often run 10 overruns in a row
+    # On the shared 2-core VMs a 1 kHz run on the real clock can overrun for many cycles in a row
     # (an overrun storm: FAULT, exit status 4); this test is about the real clock, not that
-    # watchdog, so the storm threshold is set out of reach.
-    cfg = tmp_path / "rt.toml"
-    cfg.write_text("realtime = true\n\n[loop]\noverrun_fault_count = 10000\n")
+    # watchdog, so it runs at 200 Hz (conftest.SLOW_REAL_CLOCK).
+    cfg = shipped_variant(tmp_path, "dvrk-priority", SLOW_REAL_CLOCK)
     out = tmp_path / "out"
     rc = cli.main(["run", "--config", str(cfg), "--realtime", "--duration", "0.5", "--quiet", "--out", str(out)])
     assert rc == 0
     s = json.loads((next(out.iterdir()) / "summary.json").read_text())
-    assert s["realtime"] is True and s["cycles"] + s["loop"]["skipped_slots"] >= 450
+    assert s["realtime"] is True and s["period_s"] == 0.005 and s["cycles"] + s["loop"]["skipped_slots"] >= 90
     assert s["loop"]["lateness_us"]["median"] is not None
 
 
@@ -283,7 +285,9 @@ SUMMARIES = pathlib.Path(__file__).parent / "data" / "scenario_summaries.json"
 def test_summaries_are_unchanged_by_the_restructuring(dvrk_runs, infant_run):
     """Simulated runs are deterministic: the summary of each scenario run here (every field but
     the wall-clock timing) equals, number for number, the one recorded from the code before the
-    Bridge was split into runner, pairs, watchdogs, events and cycle records."""
+    Bridge was split into runner, pairs, watchdogs, events and cycle records, and before the
+    workcell moved from Python into the shipped files (there the board plane is named as the file
+    names it, ``board``; it was ``right/board/+z``)."""
     want = json.loads(SUMMARIES.read_text())
     got = {f"dvrk-priority beta {b} hold 3": r.summary for b, r in dvrk_runs.items()}
     got["infant-peg-transfer transfers 1"] = infant_run.summary
@@ -292,4 +296,6 @@ def test_summaries_are_unchanged_by_the_restructuring(dvrk_runs, infant_run):
         # since then every run ends with a "shutdown" event (the runner's, after Bridge.shutdown)
         assert s["events"][-1]["code"] == "shutdown", key
         s["events"] = s["events"][:-1]
+        if "board" in s["constraints"]:
+            s["constraints"]["right/board/+z"] = s["constraints"].pop("board")
         assert s == want[key], key

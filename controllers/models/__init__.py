@@ -79,9 +79,10 @@ def get_spec(name: str) -> ModelSpec:
         raise ValueError(f"unknown robot model {name!r}; known models: {known}") from None
 
 
-def load(name: str) -> tuple[pinocchio.Model, ModelSpec]:
-    """Build the pinocchio model of a registered robot from its URDF."""
+def load(name: str | ModelSpec) -> tuple[pinocchio.Model, ModelSpec]:
+    """Build the pinocchio model of a registered robot (by name) or of a ``ModelSpec`` (a lab's
+    own URDF, see ``bridge.workcell.UrdfModel``) from its URDF."""
     import pinocchio
 
-    spec = get_spec(name)
+    spec = name if isinstance(name, ModelSpec) else get_spec(name)
     return pinocchio.buildModelFromUrdf(str(spec.urdf)), spec
