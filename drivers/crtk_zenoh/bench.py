@@ -1,0 +1,102 @@
+"""Timing of the CDR codec (``drivers.crtk_zenoh.cdr``) on dVRK-sized messages, for
+``teleop-bridge bench zenoh``.
+
+Measured on a 2-core lab VM shared with other jobs (load average 3.3-3.7; Python 3.11, numpy 2.4,
+rosbags 0.11.9), ``sample_messages()``, ours against rosbags' ``Typestore.serialize_cdr`` and
+``deserialize_cdr``, interleaved, median of 5 rounds of medians, us per message:
+
+    type                       ours encode  decode   rosbags encode  decode
+    sensor_msgs/JointState (7)        15.6    24.2             17.0    29.1
+    geometry_msgs/PoseStamped          3.4     5.9              6.3     9.8
+    geometry_msgs/TwistStamped         3.6     5.7              6.0     9.5
+    geometry_msgs/WrenchStamped        3.7     5.9              6.1     9.3
+    sensor_msgs/Joy                    4.5     6.6              6.7     9.1
+    std_msgs/Bool                      0.9     1.4              1.9     1.9
+    std_msgs/String                    1.5     2.0              2.7     3.1
+    std_msgs/Empty                     0.7     1.2              1.8     1.9
+    crtk_msgs/OperatingState           3.4     5.0              5.4     7.2
+    crtk_msgs/StringStamped            2.6     4.3              5.0     7.0
+
+Figures on this VM move by a factor of 2 with the other jobs' load; compare within one run. Much
+of JointState's time goes to its seven name strings.
+"""
+from __future__ import annotations
+
+import gc
+import statistics
+import time
+
+import numpy as np
+
+from .cdr import (
+    Bool,
+    Empty,
+    Header,
+    JointState,
+    Joy,
+    OperatingState,
+    PoseStamped,
+    String,
+    StringStamped,
+    Time,
+    TwistStamped,
+    WrenchStamped,
+)
+
+MTM_JOINTS = ("outer_yaw", "shoulder_pitch", "elbow_pitch", "wrist_platform", "wrist_pitch",
+              "wrist_yaw", "wrist_roll")
+
+
+def sample_messages() -> dict[str, object]:
+    """One message of each type as a dVRK sends it, by ROS 2 type name (JointState: an MTM's 7
+    joints with position, velocity and effort)."""
+    header = Header(Time(1_765_700_000, 123_456_789), "MTMR_base")
+    q = np.linspace(-0.5, 0.6, len(MTM_JOINTS))
+    msgs = [
+        JointState(header, list(MTM_JOINTS), q, 0.1 * q, 0.01 * q),
+        PoseStamped(header, np.array([0.01, -0.02, -0.15]), np.array([0.0, 0.7071, 0.0, 0.7071])),
+        TwistStamped(header, np.array([0.001, 0.0, -0.002]), np.array([0.0, 0.01, 0.0])),
+        WrenchStamped(header, np.array([0.5, -1.0, 2.0]), np.zeros(3)),
+        Joy(header, np.empty(0, np.float32), np.array([1], np.int32)),
+        Bool(True),
+        String("ENABLED"),
+        Empty(),
+        OperatingState(header, "ENABLED", True, False),
+        StringStamped(header, "enable"),
+    ]
+    return {m.TYPENAME: m for m in msgs}
+
+
+def _median_us(fn, arg, seconds: float, batch: int = 200) -> float:
+    """Median over batches of the mean time of one call, in microseconds, for about ``seconds``."""
+    per_call = []
+    deadline = time.perf_counter() + seconds
+    while True:
+        t = time.perf_counter_ns()
+        for _ in range(batch):
+            fn(arg)
+        per_call.append((time.perf_counter_ns() - t) / batch / 1000.0)
+        if time.perf_counter() >= deadline and len(per_call) >= 3:
+            return round(statistics.median(per_call), 2)
+
+
+def codec_benchmark(seconds: float = 2.0) -> dict[str, dict[str, float]]:
+    """``{type name: {"encode": us, "decode": us}}``: median microseconds per message for each of
+    ``sample_messages()``, ``seconds`` in all (split evenly), with the garbage collector off."""
+    msgs = sample_messages()
+    share = seconds / (2 * len(msgs))
+    out = {}
+    gc.collect()
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for name, msg in msgs.items():
+            payload = msg.encode()
+            out[name] = {
+                "encode": _median_us(type(msg).encode, msg, share),
+                "decode": _median_us(type(msg).decode, payload, share),
+            }
+    finally:
+        if was_enabled:
+            gc.enable()
+    return out
