@@ -30,6 +30,7 @@ from controllers import models as M
 from controllers.qp import validate_beta
 from drivers import base as drivers
 from drivers import mock as _mock  # noqa: F401  (registers the "mock" devices)
+from drivers.crtk_zenoh.settings import ZenohSection  # (registers the "crtk_zenoh" settings)
 from drivers.settings import Strict, fixed_length
 from sim_backends.scripts import Script
 
@@ -401,6 +402,7 @@ class Workcell(Strict):
     masters: Annotated[list[Master], Field(max_length=16)] = []
     pairs: Annotated[list[PairSection], Field(max_length=16)] = []
     constraints: Annotated[list[Fixture], Field(max_length=256)] = []
+    zenoh: ZenohSection | None = None
     sim: SimSection = SimSection()
 
     source: ClassVar[str] = "<config>"
@@ -847,7 +849,7 @@ def check(wc: Workcell) -> list[Issue]:
         if simulated and r.placement is None:
             err(f"{p}.placement", f"a simulated robot (driver {r.device.driver!r}) needs its initial placement",
                 None, False)
-        if not simulated and r.placement is not None:
+        if not simulated and not type(r.device).fakeable and r.placement is not None:
             err(f"{p}.placement", f"only simulated robots take a placement; driver {r.device.driver!r} reads "
                 "the joints from the robot", None, False)
         pl = r.placement
@@ -865,8 +867,20 @@ def check(wc: Workcell) -> list[Issue]:
         if simulated and m.operator is None:
             err(f"masters[{i}].operator", f"a simulated master (driver {m.device.driver!r}) needs an operator "
                 "script", None, False)
-        if not simulated and m.operator is not None:
+        if not simulated and not type(m.device).fakeable and m.operator is not None:
             err(f"masters[{i}].operator", "only simulated masters take an operator script", None, False)
+    # --- zenoh devices: one session, distinct namespaces
+    zenoh_devices = [(key, i, it) for key, items in (("robots", wc.robots), ("masters", wc.masters))
+                     for i, it in enumerate(items) if it.device.driver == "crtk_zenoh"]
+    if zenoh_devices and wc.zenoh is None:
+        err("zenoh", "a workcell with crtk_zenoh devices needs a [zenoh] table (its connect or listen "
+            "endpoints)", None, False)
+    seen_ns: dict[str, str] = {}
+    for key, i, it in zenoh_devices:
+        ns = it.device.prefix + it.device.namespace
+        if ns in seen_ns:
+            err(f"{key}[{i}].device.namespace", f"{seen_ns[ns]} already uses namespace {ns!r}", it.device.namespace)
+        seen_ns.setdefault(ns, f"{key}[{i}]")
     # --- pairs
     used_r, used_m, pair_names = {}, {}, []
     for i, pr in enumerate(wc.pairs):

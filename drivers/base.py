@@ -231,6 +231,12 @@ def register(kind: str, driver: str, settings: type | None = None):
     return deco
 
 
+def register_settings(kind: str, driver: str, settings: type) -> None:
+    """Register the settings schema of a driver whose class is imported only when it is used
+    (a driver with heavy imports: the workcell file is validated without them)."""
+    _SETTINGS[(kind, driver)] = settings
+
+
 def driver_names(kind: str) -> list[str]:
     """The registered drivers of ``kind`` ('slave' or 'master') that have a settings schema."""
     return sorted(d for k, d in _SETTINGS if k == kind)

@@ -32,6 +32,9 @@ class DriverSettings(Strict):
 
     period_range_s: ClassVar[tuple[float, float]] = (1e-4, 0.1)
     simulated: ClassVar[bool] = False
+    # a real device that ``teleop-bridge sim-dvrk`` can stand in for: its placement / operator
+    # in the file are optional and used only by that fake process
+    fakeable: ClassVar[bool] = False
 
 
 def fixed_length(n: int, what: str = "numbers") -> BeforeValidator:
