@@ -21,6 +21,7 @@ from controllers import constraints as C
 from controllers import ik
 from controllers.kinematics import RobotKinematics
 from controllers.qp import QPConfig
+import drivers.crtk_zenoh.driver  # noqa: F401  (registers the crtk_zenoh devices; zenoh is imported on use)
 from drivers.base import create
 from sim_backends import scripts as SC
 from sim_backends.scenes import Scene, cuboid_planes
@@ -90,7 +91,7 @@ def _kinematics(wc: W.Workcell, i: int) -> RobotKinematics:
 
 def _q0(wc: W.Workcell, i: int, k: RobotKinematics) -> np.ndarray:
     pl = wc.robots[i].placement
-    if pl is None:   # a real device: the joints come from its first reading
+    if pl is None:   # a real device: the joints come from its first reading (sim-dvrk: its placement)
         return np.clip(np.zeros(k.n), k.q_min, k.q_max)
     if pl.q0 is not None:
         return np.array(pl.q0, float)
@@ -179,9 +180,7 @@ def _slave(wc: W.Workcell, i: int, k: RobotKinematics, q0: np.ndarray, opt: SimO
                       velocity_feedforward=opt.velocity_feedforward, q_min=lo, q_max=hi, watchdog_s=dev.watchdog_s)
     if dev.driver == "mock":
         return create("slave", "mock", name=k.name, n_joints=k.n, q0=q0, clock=clock, watchdog_s=dev.watchdog_s)
-    settings = dev.model_dump()
-    settings.pop("driver")
-    return create("slave", dev.driver, name=k.name, n_joints=k.n, clock=clock, **settings)
+    return create("slave", dev.driver, name=k.name, n_joints=k.n, **_real_device_args(wc, dev, clock))
 
 
 class _Shifted:
@@ -197,7 +196,14 @@ class _Shifted:
         return self.op.buttons(t - self.t0)
 
 
-def _master(m: W.Master, plan, opt: SimOptions, t0: float, clock):
+def _real_device_args(wc: W.Workcell, dev, clock) -> dict:
+    """What a real device's driver is built with: its validated settings, the workcell's zenoh
+    section, the workcell's name and folder (for relative paths), the clock."""
+    return dict(settings=dev, zenoh=wc.zenoh, clock=clock, workcell_name=wc.name or "teleop-bridge",
+                base_dir=W.base_dir_of(wc))
+
+
+def _master(wc: W.Workcell, m: W.Master, plan, opt: SimOptions, t0: float, clock):
     dev = m.device
     if dev.driver == "mock":
         op = plan.operator
@@ -206,9 +212,7 @@ def _master(m: W.Master, plan, opt: SimOptions, t0: float, clock):
     if dev.driver == "sim":
         return create("master", "sim", name=m.name, operator=_Shifted(plan.operator, t0),
                       hand_stiffness=opt.hand_stiffness, clock=clock)
-    settings = dev.model_dump()
-    settings.pop("driver")
-    return create("master", dev.driver, name=m.name, clock=clock, **settings)
+    return create("master", dev.driver, name=m.name, **_real_device_args(wc, dev, clock))
 
 
 def pair_configs(wc: W.Workcell) -> list[PairConfig]:
@@ -228,7 +232,7 @@ def build(wc: W.Workcell, clock=None, t0: float = 0.0) -> System:
     plans: dict[str, SC.OperatorPlan] = {}
     meta: dict = {}
     for i, m in enumerate(wc.masters):
-        if m.operator is None:
+        if m.operator is None or not type(m.device).simulated:   # a real device's operator is sim-dvrk's
             continue
         pc = by_master.get(m.name)
         if pc is None:
@@ -242,7 +246,7 @@ def build(wc: W.Workcell, clock=None, t0: float = 0.0) -> System:
             raise W.ConfigError(W.source_of(wc), [W.Issue(f"masters[{i}].operator", str(exc), None, False)]) from None
         meta.update(plans[m.name].meta)
     slaves = [_slave(wc, i, k, q, opt, clock) for i, (k, q) in enumerate(zip(scene.kins, scene.q0))]
-    masters = [_master(m, plans.get(m.name), opt, t0, clock) for m in wc.masters]
+    masters = [_master(wc, m, plans.get(m.name), opt, t0, clock) for m in wc.masters]
     if wc.duration_s is not None:
         duration = wc.duration_s
     elif plans:

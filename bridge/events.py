@@ -62,6 +62,8 @@ class Code(str, enum.Enum):
     OVERRUN_STORM = "overrun_storm"
     EXCEPTION = "exception"
     DRIVER_EXCEPTION = "driver_exception"
+    DEVICE_NOTICE = "device_notice"       # what a driver reports (rejected samples, ...)
+    DEVICE_TOO_SLOW = "device_too_slow"   # a stream too slow for the watchdog while enabling
     RECORDER_ERROR = "recorder_error"
     REPEATED = "repeated"
 

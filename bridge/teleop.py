@@ -131,6 +131,7 @@ class Bridge:
         self._disable_requested = False
         self._just_enabled = False
         self._enable_t0 = 0.0
+        self._slow_reported: set[str] = set()
         self.qp_failures = 0
         self.qp_failures_total = 0
         self.last_result = None
@@ -252,12 +253,18 @@ class Bridge:
                 self._driver_error(dev)
             elif snap.seq != self._slave_seq[i]:
                 self._slave_seq[i], self._slave_arrival[i] = snap.seq, now
+            self._notices(dev)
         for pr in self.pairs:
             pr.snap = snap = pr.master.read(now)
             if snap is None:
                 self._driver_error(pr.master)
             elif snap.seq != pr.seq:
                 pr.seq, pr.arrival = snap.seq, now
+            self._notices(pr.master)
+
+    def _notices(self, dev) -> None:
+        for message in dev.take_notices():
+            self.emit(Level.WARNING, dev.name, Code.DEVICE_NOTICE, message)
 
     def update(self) -> None:
         """Requests, watchdogs, state machines, Problem (6), integration, Eq. (7); then the
@@ -310,6 +317,7 @@ class Bridge:
             self._request_all("enable")
             self.safe_state(TeleopState.ENABLING)
             self._enable_t0 = self.now
+            self._slow_reported = set()
             self.emit(Level.INFO, "bridge", Code.ENABLING, "enabling slaves and masters")
 
     def _check(self) -> None:
@@ -392,11 +400,15 @@ class Bridge:
                 self.cmd_valid[i] = True
                 if not snap.is_homed:
                     why = "not homed"
+            if why is None:
+                why = self._too_slow(dev, self.params.slave_timeout_cycles * self.dt)
             if why is not None:
                 waiting.append(f"{dev.name} ({why})")
         for pr in self.pairs:
-            if not pr.fresh:
-                waiting.append(f"{pr.master.name} ({pr.why_unusable})")
+            why = (pr.why_unusable if not pr.fresh
+                   else self._too_slow(pr.master, self.params.master_timeout_cycles * self.dt))
+            if why is not None:
+                waiting.append(f"{pr.master.name} ({why})")
         if waiting:
             if now - self._enable_t0 > self.params.enable_timeout_s:
                 self.fault("bridge", Code.ENABLE_TIMEOUT, f"not enabled after {self.params.enable_timeout_s:.1f} s: "
@@ -420,6 +432,15 @@ class Bridge:
         # the running watchdogs check everything again next cycle before anything may follow
         self._just_enabled = True
         self.emit(Level.INFO, "bridge", Code.ENABLED, "slaves enabled and homed; aligning")
+
+    def _too_slow(self, dev, timeout_s: float) -> str | None:
+        """The driver's own readiness verdict (a stream too slow for the watchdog), reported once
+        per enabling as an event."""
+        why = dev.not_ready(self.now, timeout_s)
+        if why is not None and dev.name not in self._slow_reported:
+            self._slow_reported.add(dev.name)
+            self.emit(Level.WARNING, dev.name, Code.DEVICE_TOO_SLOW, f"not following yet: {why}")
+        return why
 
     def _slave_pose(self, i: int):
         k = self.kins[i]

@@ -186,6 +186,16 @@ class Device(ABC):
     def on_request_state(self, command: str) -> None:
         """Driver hook for ``request_state`` (default: nothing to do)."""
 
+    def not_ready(self, now: float, timeout_s: float) -> str | None:
+        """While enabling: why the device cannot serve a watchdog of ``timeout_s`` yet (a stream
+        arriving too slowly, say), or None. The bridge waits, and names it if enabling times out."""
+        return None
+
+    def take_notices(self) -> list[str]:
+        """Messages for the operator since the last call (rejected samples and the like), which
+        the bridge turns into events; drivers that have none keep the default."""
+        return []
+
 
 class SlaveDevice(Device):
     """A slave robot: ``read`` gives a ``SlaveSnapshot``, ``write`` takes a ``SlaveCommand``."""
