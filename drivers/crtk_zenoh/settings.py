@@ -71,7 +71,8 @@ class CrtkMasterSettings(DriverSettings):
     ``gripper/measured_js`` (``gripper = true``), ``operating_state``; sends ``body/servo_cf`` or
     ``spatial/servo_cf`` (``wrench``), ``use_gravity_compensation``, ``state_command``. Clutch and
     operator presence come from ``sensor_msgs/Joy`` keys (button ``joy_button``), debounced for
-    ``debounce_s``. ``operator`` in the workcell is used only by ``teleop-bridge sim-dvrk``."""
+    ``debounce_s``; ``presence = "always"`` for a device without a presence sensor (a Phantom).
+    ``operator`` in the workcell is used only by ``teleop-bridge sim-dvrk``."""
 
     period_range_s: ClassVar[tuple[float, float]] = CRTK_PERIOD_RANGE_S
     simulated: ClassVar[bool] = False
@@ -84,7 +85,8 @@ class CrtkMasterSettings(DriverSettings):
     gripper: bool = True
     gravity_compensation: bool = True
     clutch_key: JoyKey = "console/clutch"
-    operator_present_key: JoyKey | None = "console/operator_present"
+    operator_present_key: JoyKey = "console/operator_present"
+    presence: Literal["joy", "always"] = Field("joy", description='"always": a device without a presence sensor')
     joy_button: Annotated[int, Field(ge=0, le=63)] = 0
     debounce_s: Annotated[float, Field(ge=0.0, le=0.5)] = 0.02
     max_force_n: Annotated[float, Field(gt=0.0, le=MTM_MAX_FORCE_N)] = 10.0
@@ -136,7 +138,7 @@ def master_keys(s: CrtkMasterSettings) -> MasterKeys:
     return MasterKeys(b + "measured_cp", b + "gripper/measured_js", b + "operating_state",
                       b + f"{s.wrench}/servo_cf", b + "use_gravity_compensation", b + "state_command",
                       s.prefix + s.clutch_key,
-                      None if s.operator_present_key is None else s.prefix + s.operator_present_key,
+                      None if s.presence == "always" else s.prefix + s.operator_present_key,
                       device_token(s.prefix, s.namespace))
 
 
