@@ -132,6 +132,7 @@ class Bridge:
         self._just_enabled = False
         self._enable_t0 = 0.0
         self._slow_reported: set[str] = set()
+        self._source_stamps = [0.0] * len(slaves)
         self.qp_failures = 0
         self.qp_failures_total = 0
         self.last_result = None
@@ -514,10 +515,13 @@ class Bridge:
 
     def _write(self) -> None:
         now, hb = self.now, self.heartbeat
+        src = self._source_stamps
+        for pr in self.pairs:   # which master sample each slave's setpoint follows (latency probes)
+            src[pr.robot] = pr.snap.source_stamp if pr.state is TeleopState.FOLLOWING and pr.snap else 0.0
         for i, dev in enumerate(self.slaves):
             if not self.cmd_valid[i] or self.state is TeleopState.DISABLED:
                 continue
-            if not dev.write(now, SlaveCommand(self.q_cmd[i].copy(), self.qdot[i].copy(), hb)):
+            if not dev.write(now, SlaveCommand(self.q_cmd[i].copy(), self.qdot[i].copy(), hb, src[i])):
                 # the slave no longer gets setpoints: nothing else is safe
                 self.fault(dev.name, Code.SLAVE_WRITE_FAILED, f"setpoint not sent: {dev.io_error}")
         for pr in self.pairs:

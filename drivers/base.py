@@ -82,6 +82,7 @@ class MasterSnapshot:
     gripper: float = 0.0         # rad
     state: OperatingState = OperatingState.DISABLED
     seq: int = 0
+    source_stamp: float = 0.0    # s, the device's own stamp of the sample (0: none; for latency probes)
 
 
 @dataclass(slots=True)
@@ -91,6 +92,7 @@ class SlaveCommand:
     position: np.ndarray         # (n,) rad or m
     velocity: np.ndarray         # (n,) rad/s or m/s
     heartbeat: int = 0           # bridge cycle counter; a device stops if it stops changing
+    source_stamp: float = 0.0    # the paired master sample's source_stamp while following (else 0)
 
 
 @dataclass(slots=True)

@@ -351,8 +351,8 @@ def test_drivers_are_found_by_name_after_importing_the_packages():
     op = ScriptedOperator(np.zeros(3), [])
     assert type(drivers.create("master", "sim", name="m", operator=op)).__name__ == "SimMaster"
     try:
-        drivers.create("slave", "crtk_zenoh", name="x")
+        drivers.create("slave", "ethercat", name="x")
     except ValueError as exc:
-        assert "unknown slave driver 'crtk_zenoh'" in str(exc) and "mock" in str(exc) and "sim" in str(exc)
+        assert "unknown slave driver 'ethercat'" in str(exc) and "mock" in str(exc) and "sim" in str(exc)
     else:
         raise AssertionError("an unknown driver must be a clear error")

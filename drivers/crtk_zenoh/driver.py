@@ -329,7 +329,10 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         vel = np.asarray(command.velocity, float) if self.settings.velocity_feedforward else np.zeros(0)
         if pos.shape != (self.n_joints,) or not np.all(np.isfinite(pos)) or not np.all(np.isfinite(vel)):
             raise ValueError("servo_jp: not finite or wrong length; not sent")
-        self._servo.put(cdr.JointState(_ros_header(), [], pos, vel).encode())
+        header = _ros_header()
+        if self.settings.latency_probe and command.source_stamp > 0.0:
+            header.frame_id = f"src {command.source_stamp:.9f}"
+        self._servo.put(cdr.JointState(header, [], pos, vel).encode())
         self.commands_sent += 1
 
     def on_request_state(self, command: str) -> None:
@@ -403,7 +406,7 @@ class CrtkMaster(_CrtkDevice, MasterDevice):
             self._poll_button(self._present, "present", now)
         return MasterSnapshot(self._stamp, self._position.copy(), self._orientation.copy(),
                               self._debounced("clutch", now), self._debounced("present", now), self._gripper,
-                              self._device_state(), self._seq)
+                              self._device_state(), self._seq, self._cp.last_stamp if self._seq else 0.0)
 
     def _take_pose(self, payload: bytes, now: float) -> None:
         key = self._cp.key

@@ -63,6 +63,8 @@ class CrtkSlaveSettings(DriverSettings):
     jaw: bool = False
     velocity_feedforward: bool = True
     home_timeout_s: Annotated[float, Field(gt=0.0, le=120.0)] = 20.0
+    latency_probe: bool = Field(False, description="bench only: servo_jp's frame_id carries the stamp of the "
+                                "master sample it follows (`src SEC.NSEC`)")
 
 
 class CrtkMasterSettings(DriverSettings):
