@@ -198,23 +198,31 @@ class _CrtkDevice:
                 self.rej.reject(stream.key, exc.reason)
                 continue
             st = _STATES.get(msg.state)
-            stamp = _stamp(msg.header)
             if st is None:
                 self.rej.reject(stream.key, f"unknown state {msg.state[:20]!r}")
                 continue
-            if stamp <= 0.0:
-                self.rej.reject(stream.key, "stamp 0")
+            # a state repeated with the same stamp is the same news, not out of order
+            if not self._fresh_stamp(stream, msg.header, now, repeat_ok=True):
                 continue
-            if stamp < stream.last_stamp:
-                self.rej.reject(stream.key, "out of order")
-                continue
-            stream.accepted(stamp, now)
-            self.rej.good(stream.key)
             self.state, self.is_homed, self.is_busy = st, msg.is_homed, msg.is_busy
         if self._enable_requested and not self._home_sent and self.state is OperatingState.ENABLED \
                 and not self.is_homed and not self.is_busy:
             self._send_state("home")
             self._home_sent = True
+
+    def _fresh_stamp(self, stream: _Stream, header: cdr.Header, now: float, repeat_ok: bool = False) -> bool:
+        """Accept a sample by its ROS stamp: not 0 (CRTK: invalid), newer than the last accepted
+        one (``repeat_ok``: or equal). Counts the rejection otherwise."""
+        stamp = _stamp(header)
+        if stamp <= 0.0:
+            self.rej.reject(stream.key, "stamp 0")
+            return False
+        if stamp < stream.last_stamp or (stamp == stream.last_stamp and not repeat_ok):
+            self.rej.reject(stream.key, "out of order")
+            return False
+        stream.accepted(stamp, now)
+        self.rej.good(stream.key)
+        return True
 
     def _send_state(self, command: str) -> None:
         self._state_pub.put(cdr.StringStamped(_ros_header(), command).encode())
@@ -312,13 +320,8 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
             return self.rej.reject(key, f"{msg.velocity.size} velocities for {n} joints")
         if not (np.all(np.isfinite(msg.position)) and np.all(np.isfinite(msg.velocity))):
             return self.rej.reject(key, "non-finite")
-        stamp = _stamp(msg.header)
-        if stamp <= 0.0:
-            return self.rej.reject(key, "stamp 0")
-        if stamp <= self._js.last_stamp:
-            return self.rej.reject(key, "out of order")
-        self._js.accepted(stamp, now)
-        self.rej.good(key)
+        if not self._fresh_stamp(self._js, msg.header, now):
+            return
         self._position = msg.position
         self._velocity = msg.velocity if msg.velocity.size else np.zeros(n)
         self._stamp = now
@@ -420,13 +423,8 @@ class CrtkMaster(_CrtkDevice, MasterDevice):
         n2 = float(q @ q)
         if not 0.25 <= n2 <= 4.0:
             return self.rej.reject(key, "not a quaternion")
-        stamp = _stamp(msg.header)
-        if stamp <= 0.0:
-            return self.rej.reject(key, "stamp 0")
-        if stamp <= self._cp.last_stamp:
-            return self.rej.reject(key, "out of order")
-        self._cp.accepted(stamp, now)
-        self.rej.good(key)
+        if not self._fresh_stamp(self._cp, msg.header, now):
+            return
         self._position = np.array(p, float)
         self._orientation = np.array([q[3], q[0], q[1], q[2]]) / math.sqrt(n2)
         self._stamp = now
