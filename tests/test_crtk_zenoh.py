@@ -343,3 +343,18 @@ def test_fuzz_through_the_driver_into_a_running_bridge():
             assert np.all(np.isfinite(cmd.position))
     finally:
         r.close()
+
+
+def test_with_synchronised_clocks_a_sample_is_as_old_as_its_ros_stamp():
+    r = Rig({"zenoh.clocks_synchronized": True})
+    try:
+        time.sleep(0.3)
+        psm = r.slave("PSM1")
+        r.put("PSM1/measured_js", _ros_joint_state(np.zeros(6), t=time.time() - 0.5))   # sent 0.5 s ago
+        snap = _wait(lambda: (s := psm.read(10.0)).seq and s, "the sample")
+        assert 9.45 < snap.stamp < 9.51                  # 0.5 s old on the bridge clock: stale
+        r.put("PSM1/measured_js", _ros_joint_state(np.zeros(6), t=time.time() + 1.0))   # a clock ahead
+        snap = _wait(lambda: (s := psm.read(20.0)).seq == 2 and s, "the second sample")
+        assert snap.stamp > 20.9                         # in the future: the bridge's watchdog rejects it
+    finally:
+        r.close()

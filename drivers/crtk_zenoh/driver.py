@@ -14,7 +14,8 @@ until a good sample arrives, which reports the burst's total. A rejected sample 
 good one in place, so a device that sends only garbage goes stale and trips the watchdog.
 
 The time of a sample on the bridge clock is the read at which it was first seen (its arrival,
-within one period); the ROS stamps order samples from one device only.
+within one period); the ROS stamps order samples from one device only, unless the workcell declares
+the clocks synchronised (``[zenoh] clocks_synchronized``): then a sample's age is its ROS stamp's.
 
 Liveliness: each device watches its token (``settings.device_token``; ``liveliness = false`` for a
 real dVRK behind zenoh-bridge-ros2dds). A token that disappears makes the device report FAULT at
@@ -129,6 +130,7 @@ class _CrtkDevice:
     """What arms and masters share: the session, publishers, liveliness, state, rejections."""
 
     shared = None
+    _sync = False
 
     def _open(self, settings, zenoh: ZenohSection | None, keys, workcell_name: str, base_dir):
         if zenoh is None:
@@ -139,6 +141,7 @@ class _CrtkDevice:
             raise RuntimeError(f"cannot open the zenoh session ({', '.join(zenoh.connect) or 'no connect'}; "
                                f"listen {', '.join(zenoh.listen) or 'none'}): {exc}") from None
         self.shared.declare_bridge_token(settings.prefix)
+        self._sync = zenoh.clocks_synchronized
         self.z = self.shared.session
         self.rej = _Rejections()
         self.state = OperatingState.DISABLED
@@ -209,6 +212,14 @@ class _CrtkDevice:
                 and not self.is_homed and not self.is_busy:
             self._send_state("home")
             self._home_sent = True
+
+    def _bridge_time(self, stream: _Stream, now: float) -> float:
+        """A sample's time on the bridge clock: its arrival (``now``, the read that first saw it),
+        or, with clocks declared synchronised, ``now`` less its age by its ROS stamp (a stamp
+        ahead of this PC's clock gives a future time, which the bridge's watchdog rejects)."""
+        if not self._sync:
+            return now
+        return now - (time.time() - stream.last_stamp)
 
     def _fresh_stamp(self, stream: _Stream, header: cdr.Header, now: float, repeat_ok: bool = False) -> bool:
         """Accept a sample by its ROS stamp: not 0 (CRTK: invalid), newer than the last accepted
@@ -324,7 +335,7 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
             return
         self._position = msg.position
         self._velocity = msg.velocity if msg.velocity.size else np.zeros(n)
-        self._stamp = now
+        self._stamp = self._bridge_time(self._js, now)
         self._seq += 1
 
     def on_write(self, now: float, command: SlaveCommand) -> None:
@@ -427,7 +438,7 @@ class CrtkMaster(_CrtkDevice, MasterDevice):
             return
         self._position = np.array(p, float)
         self._orientation = np.array([q[3], q[0], q[1], q[2]]) / math.sqrt(n2)
-        self._stamp = now
+        self._stamp = self._bridge_time(self._cp, now)
         self._seq += 1
 
     def _poll_button(self, stream: _Stream, name: str, now: float) -> None:
