@@ -4,6 +4,8 @@
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge bench controller|loop
+  teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
+                         [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
 
 SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
 a second one exits at once (128 + the signal number) after zeroing the masters.
@@ -106,6 +108,47 @@ def _beta_arg(text: str) -> float:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return v
+
+
+def _rate_arg(text: str) -> float:
+    """argparse type: a loop rate in Hz, in [1, 10000]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a rate in Hz, found {text!r}") from None
+    if not (math.isfinite(v) and 1.0 <= v <= 10_000.0):
+        raise argparse.ArgumentTypeError(f"expected a rate in [1, 10000] Hz, found {text}")
+    return v
+
+
+def _ros_period_arg(text: str) -> float:
+    """argparse type: the fake dVRK's ROS period in s, in (0, 1]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, found {text!r}") from None
+    if not (math.isfinite(v) and 0.0 < v <= 1.0):
+        raise argparse.ArgumentTypeError(f"expected seconds in (0, 1], found {text}")
+    return v
+
+
+def _endpoint_arg(text: str) -> str:
+    """argparse type: an explicit zenoh endpoint, e.g. tcp/127.0.0.1:7447."""
+    import re
+
+    if not re.fullmatch(r"(tcp|udp|tls|quic|unixsock-stream)/.+", text):
+        raise argparse.ArgumentTypeError(f"expected an endpoint such as tcp/127.0.0.1:7447, found {text!r}")
+    return text
+
+
+def _inject_arg(text: str):
+    """argparse type: a fault injection SPEC of sim-dvrk (sim_backends.fake_dvrk.parse_injection)."""
+    from sim_backends.fake_dvrk import parse_injection
+
+    try:
+        return parse_injection(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _writable_dir(flag: str, path, what: str = "folder") -> pathlib.Path:
@@ -292,6 +335,101 @@ def workcell_table(wc, source) -> str:
     return "\n".join(lines)
 
 
+class _StopOnSignal:
+    """SIGTERM and SIGINT for sim-dvrk: the first stops the loop (its name is returned by the
+    instance, the loop's ``should_stop``), a second exits at once with 128 + its number."""
+
+    def __init__(self):
+        import signal
+
+        self.signals = (signal.SIGTERM, signal.SIGINT)
+        self.reason: str | None = None
+        self._previous: dict = {}
+
+    def __call__(self) -> str | None:
+        return self.reason
+
+    def __enter__(self) -> "_StopOnSignal":
+        import signal
+
+        for sig in self.signals:
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, prev in self._previous.items():
+            signal.signal(sig, prev if prev is not None else signal.SIG_DFL)
+
+    def _handle(self, signum, frame) -> None:
+        import os
+        import signal
+
+        name = signal.Signals(signum).name
+        if self.reason is None:
+            self.reason = name
+            os.write(2, f"sim-dvrk: {name} received: stopping (tokens undeclared, session closed); a second "
+                        f"signal exits at once\n".encode())
+            return
+        os.write(2, f"sim-dvrk: second signal ({name}): exiting at once with status {128 + signum}\n".encode())
+        os._exit(128 + signum)
+
+
+def _sim_dvrk(args) -> int:
+    from . import workcell as W
+
+    try:
+        stats_path = _writable_file("--stats", args.stats) if args.stats else None
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.ros_period < 1.0 / args.rate * (1.0 - 1e-9):
+        print(f"teleop-bridge: --ros-period: {args.ros_period:g} s is shorter than the loop period "
+              f"(1/--rate = {1.0 / args.rate:g} s)", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        wc = W.load(args.config)
+        from sim_backends.fake_dvrk import FakeDvrk
+
+        fake = FakeDvrk(wc, rate_hz=args.rate, ros_period_s=args.ros_period)
+    except W.ConfigError as exc:
+        print(_config_errors(exc), file=sys.stderr)
+        return EXIT_CONFIG
+    for inj in args.inject:
+        try:
+            fake.check_injection(inj)
+        except ValueError as exc:
+            print(f"teleop-bridge: --inject {inj.text}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        fake.open(args.listen)
+    except ValueError as exc:        # no endpoint to serve on
+        print(f"teleop-bridge: configuration error: {args.config}: zenoh: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except Exception as exc:         # zenoh.ZError: the endpoint cannot be listened on
+        where = "--listen" if args.listen else f"configuration error: {args.config}: zenoh.connect[0]"
+        print(f"teleop-bridge: {where}: cannot open the zenoh session on "
+              f"{', '.join(fake.listen + fake.connect)}: {exc}", file=sys.stderr)
+        return EXIT_USAGE if args.listen else EXIT_CONFIG
+    try:
+        with _StopOnSignal() as stop:
+            fake.serve(duration=args.duration, should_stop=stop, injections=args.inject)
+    finally:
+        fake.close()
+    stats = fake.stats(raw=True)
+    loop = stats.get("loop", {})
+    cmds = ", ".join(f"{ns} {sum(d['received'].values())} in / {sum(d['ignored'].values())} ignored"
+                     for ns, d in stats["devices"].items())
+    print(f"sim-dvrk: stopped{' by ' + fake.stop_reason if fake.stop_reason else ''} after "
+          f"{fake.elapsed_s:.1f} s, {loop.get('cycles', 0)} cycles, {loop.get('overruns', 0)} overruns; "
+          f"commands: {cmds}; session closed", file=sys.stderr)
+    if stats_path is not None:
+        stats_path.write_text(json.dumps(stats))
+        print(f"sim-dvrk: stats: {stats_path}", file=sys.stderr)
+    return EXIT_OK
+
+
 def _bench(args) -> int:
     from . import bench
 
@@ -332,6 +470,20 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
     b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")
     b.set_defaults(func=_bench)
+    f = sub.add_parser("sim-dvrk", help="a fake dVRK: serve the workcell's crtk_zenoh robots and masters over zenoh")
+    f.add_argument("--config", required=True, help="workcell file with crtk_zenoh devices (e.g. "
+                   "deploy/configs/dvrk-zenoh.toml)")
+    f.add_argument("--listen", type=_endpoint_arg,
+                   help="zenoh endpoint to listen on (default: the workcell's [zenoh] connect[0])")
+    f.add_argument("--rate", type=_rate_arg, default=1000.0, help="loop rate in Hz (default 1000)")
+    f.add_argument("--ros-period", type=_ros_period_arg, default=0.001,
+                   help="period of the data streams in s (default 0.001; 0.01 is the dVRK console's default)")
+    f.add_argument("--duration", type=_seconds_arg, help="seconds to serve (default: until SIGTERM/SIGINT)")
+    f.add_argument("--inject", type=_inject_arg, action="append", default=[], metavar="SPEC",
+                   help="fault injection, repeatable: NS:drop:STREAM, NS:freeze, NS:nan, NS:fault, NS:resume, "
+                        "kill, each with an optional @SECONDS after start")
+    f.add_argument("--stats", help="write counters and the latency probe as JSON here at exit")
+    f.set_defaults(func=_sim_dvrk)
     return p
 
 
