@@ -84,6 +84,17 @@ _seconds_arg = _duration_arg("seconds", 1.0)
 _minutes_arg = _duration_arg("minutes", 1.0 / 60.0)
 
 
+def _heartbeat_arg(text: str) -> float:
+    """argparse type: a watchdog in ms, in [5, 1000]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected milliseconds in [5, 1000], found {text!r}") from None
+    if not (math.isfinite(v) and 5.0 <= v <= 1000.0):
+        raise argparse.ArgumentTypeError(f"expected milliseconds in [5, 1000], found {text}")
+    return v
+
+
 def _steps_arg(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
@@ -392,7 +403,7 @@ def _sim_dvrk(args) -> int:
         wc = W.load(args.config)
         from sim_backends.fake_dvrk import FakeDvrk
 
-        fake = FakeDvrk(wc, rate_hz=args.rate, ros_period_s=args.ros_period)
+        fake = FakeDvrk(wc, rate_hz=args.rate, ros_period_s=args.ros_period, watchdog_s=args.heartbeat_ms * 1e-3)
     except W.ConfigError as exc:
         print(_config_errors(exc), file=sys.stderr)
         return EXIT_CONFIG
@@ -478,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rate", type=_rate_arg, default=1000.0, help="loop rate in Hz (default 1000)")
     f.add_argument("--ros-period", type=_ros_period_arg, default=0.001,
                    help="period of the data streams in s (default 0.001; 0.01 is the dVRK console's default)")
+    f.add_argument("--heartbeat-ms", type=_heartbeat_arg, default=30.0,
+                   help="the arms' servo_jp watchdog in ms (default 30, the dVRK FPGA's; longer only to try "
+                        "things on a loaded machine)")
     f.add_argument("--duration", type=_seconds_arg, help="seconds to serve (default: until SIGTERM/SIGINT)")
     f.add_argument("--inject", type=_inject_arg, action="append", default=[], metavar="SPEC",
                    help="fault injection, repeatable: NS:drop:STREAM, NS:freeze, NS:nan, NS:fault, NS:resume, "

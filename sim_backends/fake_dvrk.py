@@ -87,6 +87,12 @@ __all__ = ["HOMING_S", "WATCHDOG_S", "INJECT_KEY", "Injection", "parse_injection
            "FakeArm", "FakeMaster", "FakeDvrk", "operator_plans", "zenoh_config", "serving_endpoints"]
 
 HOMING_S = 0.1                 # s, is_busy after 'home'
+# The fake handle's inertia: the force acting on it follows the commanded wrench through a first-order
+# lag of this time constant. SimMaster's handle is massless (position = hand + R F / k at once); fed
+# over a network whose wrenches arrive bunched (two in one fake cycle after a scheduling delay), it
+# jumped by two force steps at once, 16.7 mm in 5 ms at a 200 Hz bridge, and tripped the bridge's
+# master jump gate (2 m/s) every second. A real MTM's handle and the hand holding it have mass.
+HANDLE_TAU_S = 0.02
 WATCHDOG_S = EMULATED_HEARTBEAT_S   # 30 ms, the dVRK FPGA watchdog
 STATE_PERIOD_S = 0.1           # operating_state and Joy: on change and at 10 Hz
 STATUS_PERIOD_S = 5.0          # a status line on stderr
@@ -458,8 +464,9 @@ class FakeArm(_Device):
     JAW_LIMITS = (-0.698, 1.396)   # rad, the PSM jaw (REFERENCE.md section 2)
 
     def __init__(self, name: str, settings, kin, q0: np.ndarray, opt: A.SimOptions, period_s: float,
-                 log: Callable[[str], None], probe_capacity: int = PROBE_CAPACITY):
+                 log: Callable[[str], None], probe_capacity: int = PROBE_CAPACITY, watchdog_s: float = WATCHDOG_S):
         super().__init__(name, settings, log)
+        self.watchdog_s = float(watchdog_s)
         lo, hi = A.hard_stops(kin, opt)
         # The model's own state machine is kept ENABLED while the fake's is and DISABLED otherwise
         # (that holds position); the fake runs its own watchdog, so the model's is off.
@@ -524,9 +531,9 @@ class FakeArm(_Device):
         if self.settings.jaw:
             self._jaw()
         self.crtk.tick(now)
-        if self.crtk.enabled and self._armed and now - self._last_servo > WATCHDOG_S:
+        if self.crtk.enabled and self._armed and now - self._last_servo > self.watchdog_s:
             self.enter_fault(f"watchdog: no servo_jp for {1e3 * (now - self._last_servo):.1f} ms "
-                             f"(limit {1e3 * WATCHDOG_S:.0f} ms)", now)
+                             f"(limit {1e3 * self.watchdog_s:.0f} ms)", now)
         if data:
             t = ros_time(wall)
             st = self.streams["measured_js"]
@@ -660,6 +667,9 @@ class FakeMaster(_Device):
         self.buttons = (False, False)            # clutch, operator present
         self.orientation = np.array(IDENTITY_QUATERNION, float)
         self.probe = Probe(2, probe_capacity)    # header stamp, put returned, of each measured_cp
+        self._wrench_cmd = (np.zeros(3), np.zeros(3))   # the last wrench taken (body frame)
+        self._wrench_now = (np.zeros(3), np.zeros(3))   # the wrench acting on the handle (lagged)
+        self._t_last: float | None = None
 
     def open(self, z) -> None:
         import zenoh
@@ -722,8 +732,6 @@ class FakeMaster(_Device):
 
     def _wrench(self, now: float) -> None:
         samples = _drain(self.subs.get("servo_cf"))
-        if not samples:
-            return
         key = "servo_cf"
         latest = None
         for sample in samples:
@@ -742,15 +750,28 @@ class FakeMaster(_Device):
                 self.ignore(f"{key}: {self.crtk.state}")
                 continue
             latest = (msg.force, msg.torque)
-        if latest is None:
+        if latest is not None:
+            f, t = latest
+            if self.settings.wrench == "spatial":     # SimMaster takes the body frame
+                R = to_matrix(self.orientation)
+                f, t = R.T @ f, R.T @ t
+            self._wrench_cmd = (np.array(f, float), np.array(t, float))
+            self.applied += 1
+        self._apply_wrench(now)
+
+    def _apply_wrench(self, now: float) -> None:
+        """Move the wrench acting on the handle towards the last one taken (``HANDLE_TAU_S``)."""
+        dt = 0.0 if self._t_last is None else max(0.0, now - self._t_last)
+        self._t_last = now
+        if not self.crtk.enabled:
+            self._wrench_cmd = self._wrench_now = (np.zeros(3), np.zeros(3))
             return
-        f, t = latest
-        if self.settings.wrench == "spatial":     # SimMaster takes the body frame
-            R = to_matrix(self.orientation)
-            f, t = R.T @ f, R.T @ t
+        a = 1.0 - math.exp(-dt / HANDLE_TAU_S)
+        f = self._wrench_now[0] + a * (self._wrench_cmd[0] - self._wrench_now[0])
+        t = self._wrench_now[1] + a * (self._wrench_cmd[1] - self._wrench_now[1])
+        self._wrench_now = (f, t)
         self._heartbeat += 1
-        self.sim.write(now, MasterCommand(np.array(f, float), np.array(t, float), self._heartbeat))
-        self.applied += 1
+        self.sim.write(now, MasterCommand(f.copy(), t.copy(), self._heartbeat))
 
     def summary(self) -> dict:
         out = super().summary()
@@ -860,7 +881,8 @@ class FakeDvrk:
     """
 
     def __init__(self, wc: W.Workcell, rate_hz: float = 1000.0, ros_period_s: float = 0.001,
-                 log: Callable[[str], None] = _stderr_log, probe_capacity: int = PROBE_CAPACITY):
+                 log: Callable[[str], None] = _stderr_log, probe_capacity: int = PROBE_CAPACITY,
+                 watchdog_s: float = WATCHDOG_S):
         if not (math.isfinite(rate_hz) and rate_hz > 0.0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.period_s = 1.0 / rate_hz
@@ -880,8 +902,8 @@ class FakeDvrk:
         opt = A.sim_options(wc)
         pairs = A.pair_configs(wc)
         plans = operator_plans(wc, scene, pairs, opt)
-        self.arms = [FakeArm(r.name, r.device, scene.kins[i], scene.q0[i], opt, self.period_s, log, probe_capacity)
-                     for i, r in enumerate(wc.robots) if r.device.driver == "crtk_zenoh"]
+        self.arms = [FakeArm(r.name, r.device, scene.kins[i], scene.q0[i], opt, self.period_s, log, probe_capacity,
+                             watchdog_s) for i, r in enumerate(wc.robots) if r.device.driver == "crtk_zenoh"]
         self.masters = []
         for m in wc.masters:
             if m.device.driver != "crtk_zenoh":

@@ -67,9 +67,9 @@ def _stamp(msg) -> float:
 class Fake:
     """`teleop-bridge sim-dvrk` in a subprocess (stderr to a file) and a zenoh session on it."""
 
-    def __init__(self, tmp_path, *extra: str):
-        self.port = _free_port()
-        self.cfg = _workcell(tmp_path, self.port)
+    def __init__(self, tmp_path, *extra: str, cfg: pathlib.Path | None = None, port: int | None = None):
+        self.port = _free_port() if port is None else port
+        self.cfg = _workcell(tmp_path, self.port) if cfg is None else cfg
         self.stats_path = tmp_path / "stats.json"
         self.err_path = tmp_path / "stderr.txt"
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]))

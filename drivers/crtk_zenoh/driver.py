@@ -21,8 +21,9 @@ Liveliness: each device watches its token (``settings.device_token``; ``liveline
 real dVRK behind zenoh-bridge-ros2dds). A token that disappears makes the device report FAULT at
 once (the bridge's watchdog faults); recovery needs the token back and an explicit enable.
 
-Enabling: ``enable`` is sent on ``state_command``; once the device reports ENABLED and not homed,
-the driver sends ``home`` (once per enable). While enabling, ``not_ready`` reports a stream whose
+Enabling: ``enable`` is sent on ``state_command`` (after ``disable`` when the device reports FAULT:
+the CRTK way out of FAULT, so an explicit enable is the recovery); once the device reports ENABLED
+and not homed, the driver sends ``home`` (once per enable). While enabling, ``not_ready`` reports a stream whose
 measured arrival interval is too long for the watchdog, with the rate seen, the rate needed and
 how to change it.
 """
@@ -353,6 +354,8 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         if command == "enable":
             self._enable_requested, self._home_sent = True, False
             self.status = DeviceStatus()
+            if self.state is OperatingState.FAULT:   # CRTK: a FAULT is left through DISABLED
+                self._send_state("disable")
         elif command == "disable":
             self._enable_requested = False
             self._hold.put(cdr.Empty().encode())
@@ -479,6 +482,8 @@ class CrtkMaster(_CrtkDevice, MasterDevice):
         if command == "enable":
             self._enable_requested, self._home_sent = True, False
             self.status = DeviceStatus()
+            if self.state is OperatingState.FAULT:
+                self._send_state("disable")
         elif command == "disable":
             self._enable_requested = False
             self._wrench.put(cdr.WrenchStamped(_ros_header(), np.zeros(3), np.zeros(3)).encode())
