@@ -21,6 +21,7 @@ from controllers import constraints as C
 from controllers import ik
 from controllers.kinematics import RobotKinematics
 from controllers.qp import QPConfig
+import drivers.can402.driver  # noqa: F401  (registers the can402 slave; python-can is imported on use)
 import drivers.crtk_zenoh.driver  # noqa: F401  (registers the crtk_zenoh devices; zenoh is imported on use)
 from drivers.base import create
 from sim_backends import scripts as SC
@@ -198,8 +199,8 @@ class _Shifted:
 
 def _real_device_args(wc: W.Workcell, dev, clock) -> dict:
     """What a real device's driver is built with: its validated settings, the workcell's zenoh
-    section, the workcell's name and folder (for relative paths), the clock."""
-    return dict(settings=dev, zenoh=wc.zenoh, clock=clock, workcell_name=wc.name or "teleop-bridge",
+    and can sections, the workcell's name and folder (for relative paths), the clock."""
+    return dict(settings=dev, zenoh=wc.zenoh, can=wc.can, clock=clock, workcell_name=wc.name or "teleop-bridge",
                 base_dir=W.base_dir_of(wc))
 
 

@@ -30,6 +30,8 @@ from controllers import models as M
 from controllers.qp import validate_beta
 from drivers import base as drivers
 from drivers import mock as _mock  # noqa: F401  (registers the "mock" devices)
+from drivers.can402 import settings as can402  # (registers the "can402" settings)
+from drivers.can402.settings import CanSection
 from drivers.crtk_zenoh.settings import ZenohSection  # (registers the "crtk_zenoh" settings)
 from drivers.settings import Strict, fixed_length
 from sim_backends.scripts import Script
@@ -403,6 +405,7 @@ class Workcell(Strict):
     pairs: Annotated[list[PairSection], Field(max_length=16)] = []
     constraints: Annotated[list[Fixture], Field(max_length=256)] = []
     zenoh: ZenohSection | None = None
+    can: CanSection | None = None
     sim: SimSection = SimSection()
 
     source: ClassVar[str] = "<config>"
@@ -881,6 +884,8 @@ def check(wc: Workcell) -> list[Issue]:
         if ns in seen_ns:
             err(f"{key}[{i}].device.namespace", f"{seen_ns[ns]} already uses namespace {ns!r}", it.device.namespace)
         seen_ns.setdefault(ns, f"{key}[{i}]")
+    # --- CAN buses and can402 axes
+    _check_can(wc, kin_models, err)
     # --- pairs
     used_r, used_m, pair_names = {}, {}, []
     for i, pr in enumerate(wc.pairs):
@@ -970,6 +975,68 @@ def check(wc: Workcell) -> list[Issue]:
     return out
 
 
+def _check_can(wc: Workcell, kin_models: dict, err) -> None:
+    """can402 robots: a [can] section, known buses, one robot per bus (its SYNC producer), node
+    ids unique on a bus, one axis per joint (``lead_m`` exactly on the prismatic ones), and every
+    bus's load at the loop period within ``can402.BUS_LOAD_LIMIT`` (worst-case bit stuffing)."""
+    from controllers.kinematics import joint_types
+
+    can_robots = [(i, r) for i, r in enumerate(wc.robots) if r.device.driver == "can402"]
+    if not can_robots:
+        return
+    if wc.can is None:
+        err("can", "a workcell with can402 robots needs a [can] section with its [[can.buses]]", None, False)
+        return
+    buses = [b.name for b in wc.can.buses]
+    for j, b in enumerate(wc.can.buses):
+        if buses.index(b.name) != j:
+            err(f"can.buses[{j}].name", f"another bus is already called {b.name!r}", b.name)
+    channels: dict[tuple[str, str], int] = {}
+    for j, b in enumerate(wc.can.buses):
+        key = (b.interface, b.channel)
+        if key in channels:
+            err(f"can.buses[{j}].channel", f"can.buses[{channels[key]}] already uses {b.interface} channel "
+                f"{b.channel!r}", b.channel)
+        channels.setdefault(key, j)
+    owner: dict[str, str] = {}
+    nodes: dict[tuple[str, int], str] = {}
+    on_bus: dict[str, list] = {b: [] for b in buses}
+    for i, r in can_robots:
+        p = f"robots[{i}].device"
+        axes = r.device.axes
+        if r.name in kin_models:
+            types = joint_types(kin_models[r.name][1])
+            if len(axes) != len(types):
+                err(f"{p}.axes", f"expected {len(types)} axes (one per joint of {kin_models[r.name][0].name}, in "
+                    f"joint order), found {len(axes)}", len(axes))
+            for j, (a, t) in enumerate(zip(axes, types)):
+                if t == "P" and a.lead_m is None:
+                    err(f"{p}.axes[{j}].lead_m", f"joint {j + 1} is prismatic: give the lead (m per screw "
+                        "revolution)", None, False)
+                if t == "R" and a.lead_m is not None:
+                    err(f"{p}.axes[{j}].lead_m", f"joint {j + 1} is revolute: drop lead_m", a.lead_m)
+        for j, a in enumerate(axes):
+            q = f"{p}.axes[{j}]"
+            if a.bus not in buses:
+                err(f"{q}.bus", f"no bus {a.bus!r}; buses: {', '.join(buses)}", a.bus)
+                continue
+            if owner.setdefault(a.bus, r.name) != r.name:
+                err(f"{q}.bus", f"bus {a.bus!r} already carries robot {owner[a.bus]!r}: one robot per bus (its "
+                    "driver is the bus's SYNC producer)", a.bus)
+            if (a.bus, a.node) in nodes:
+                err(f"{q}.node", f"node {a.node} on bus {a.bus!r} is already {nodes[(a.bus, a.node)]}", a.node)
+            nodes.setdefault((a.bus, a.node), q)
+            on_bus[a.bus].append((a, r.device.velocity_pdo))
+    T = wc.loop.period_s
+    for j, b in enumerate(wc.can.buses):
+        load = can402.bus_load(b.name, b.bitrate, T, on_bus[b.name])
+        if load.load > can402.BUS_LOAD_LIMIT:
+            err(f"can.buses[{j}]", f"bus {b.name!r} would be loaded {load.load * 100:.1f} % at {1.0 / T:g} Hz "
+                f"({load.axes} axes, {load.bits_per_s / 1e3:.0f} kbit/s of {b.bitrate / 1e3:g}: RPDO, TPDOs, SYNC "
+                f"and heartbeats, worst-case bit stuffing), more than {can402.BUS_LOAD_LIMIT * 100:.0f} %: "
+                + load.advice(T), f"{load.load * 100:.1f} %")
+
+
 # ----------------------------------------------------------------------------- shipped files
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent.parent / "deploy" / "configs"
 
@@ -1052,6 +1119,10 @@ def docs_markdown() -> str:
              "- simulated devices (`sim`, `mock`) need a `placement` (robots) or an `operator` (masters); "
              "real devices take neither;",
              "- a shaft-shaft `d_safe` exceeds the sum of the shaft radii; a cuboid has positive size;",
+             "- `can402` robots: a `[can]` section; each axis names a declared bus; one robot per bus; node ids "
+             "unique on a bus; one axis per joint, `lead_m` exactly on the prismatic joints; each bus's cyclic "
+             f"load (RPDO, TPDOs, SYNC, heartbeats, worst-case bit stuffing) at most "
+             f"{can402.BUS_LOAD_LIMIT * 100:.0f} % of its bitrate;",
              "- at start-up, a robot already inside a restricted zone or outside a safe zone is reported by "
              "name and distance and the bridge does not enable.", ""]
     order = ["Workcell"] + sorted(k for k in defs if k != "Workcell")

@@ -257,7 +257,7 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
     """A CRTK arm (dVRK PSM) over zenoh; see the module docstring."""
 
     def __init__(self, name: str, n_joints: int, settings: CrtkSlaveSettings, zenoh: ZenohSection | None,
-                 clock=None, workcell_name: str = "teleop-bridge", base_dir=None):
+                 clock=None, workcell_name: str = "teleop-bridge", base_dir=None, can=None):
         SlaveDevice.__init__(self, name)
         self.n_joints = int(n_joints)
         self._args = (settings, zenoh, arm_keys(settings), workcell_name, base_dir)
@@ -353,7 +353,7 @@ class CrtkMaster(_CrtkDevice, MasterDevice):
     """A CRTK haptic device (dVRK MTM, Phantom Omni / Touch, Force Dimension) over zenoh."""
 
     def __init__(self, name: str, settings: CrtkMasterSettings, zenoh: ZenohSection | None, clock=None,
-                 workcell_name: str = "teleop-bridge", base_dir=None):
+                 workcell_name: str = "teleop-bridge", base_dir=None, can=None):
         MasterDevice.__init__(self, name)
         self._args = (settings, zenoh, master_keys(settings), workcell_name, base_dir)
         self.settings, self.keys = settings, master_keys(settings)

@@ -1,0 +1,591 @@
+"""Driver ``can402``: a robot whose joints are CiA 402 drives in cyclic synchronous position mode
+(CSP, 0x6060 = 8) on one or more CAN buses, through python-can.
+
+Set-up (blocking, before the loop; each step has a timeout and an error naming the node, the bus
+and the step): ``configure`` opens the buses and, per axis, sends NMT pre-operational, maps
+RPDO1 = controlword 0x6040 + target position 0x607A, TPDO1 = statusword 0x6041 + position actual
+0x6064 and (``velocity_pdo``) TPDO2 = velocity actual 0x606C, both sent on every SYNC, sets
+0x6060 = 8 and checks 0x6061, sets the heartbeat producer 0x1017, and starts the node (NMT
+operational, confirmed by its heartbeat). ``activate`` reads each position, sets the target to it
+and walks the 402 state machine to OPERATION ENABLED with PDOs (no jump: the target is the actual
+position at every step). The SDOs are expedited, written here on python-can: the ``canopen``
+library is not used (its 402 state changes block for up to a second, and the driver needs only a
+dozen standard objects, so no EDS file is read).
+
+Each cycle, from the loop, never blocking: ``read`` drains the buses (``recv(timeout=0)``) and
+takes the TPDOs that answered the previous SYNC; ``write`` sends each axis its RPDO and each bus one
+SYNC: the bridge's loop is the SYNC producer. A cycle whose write did not happen (the bridge
+disabled, say) gets its RPDOs (the held target) and SYNC at the next read, so the drives' TPDOs
+and the watchdogs keep going. A joint sample is published (new ``seq``, stamped with the read
+that took it: its arrival, within one period of the SYNC it answered) only when every axis
+answered; a TPDO that arrives late is taken in the next read.
+
+Faults, latched until an explicit enable: a heartbeat missing beyond its axis's timeout or one
+that says the node left operational, an EMCY (code and error register decoded), a statusword
+that leaves OPERATION ENABLED or shows the following-error bit, no TPDO from an axis for
+``TPDO_MISSING_SYNCS`` SYNCs, a failed send, a bus-off or error-passive error frame. The snapshot
+then reports FAULT with the node and the reason in ``status`` (the bridge's watchdog faults the
+same cycle), every axis gets quick-stop (0x02) and its last target (nothing that moves). ``enable``
+clears the latch and walks every axis again (fault reset 0x80 on a rising edge, then the walk),
+cycle by cycle; ``not_ready`` says which node is not there yet.
+
+Bad frames are counted by reason (``bad``) and reported once per burst, and never become a
+joint reading: an unknown COB-ID, a wrong DLC, a TPDO whose statusword is no 402 state or whose
+position or velocity implies more than the plausible speed, a SYNC from another producer, an
+unexpected SDO answer. A frame that passes every check is indistinguishable from the drive's.
+"""
+from __future__ import annotations
+
+import collections
+import math
+import time
+
+import numpy as np
+
+from drivers.base import DeviceStatus, OperatingState, SlaveCommand, SlaveDevice, SlaveSnapshot, register
+
+from . import protocol as P
+from .settings import Can402Axis, Can402Settings, CanBus, CanSection
+
+TPDO_MISSING_SYNCS = 3          # SYNCs without a TPDO from an axis that are a FAULT
+SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
+PLAUSIBLE_SLACK_S = 0.005       # added to the time since the last sample in the speed plausibility bound
+
+
+class CanSetupError(RuntimeError):
+    """A set-up step failed: the message names the node, the bus and the step."""
+
+
+class _Link:
+    """One bus of the robot: the python-can bus, and its bad-frame burst."""
+
+    def __init__(self, spec: CanBus):
+        self.spec = spec
+        self.name = spec.name
+        self.bus = None
+        self.burst = 0
+        self._message = None
+
+    def open(self) -> None:
+        import can
+
+        kw = {} if self.spec.interface in ("virtual", "remote") else {"bitrate": self.spec.bitrate}
+        try:
+            self.bus = can.Bus(interface=self.spec.interface, channel=self.spec.channel, **kw)
+            self._message = can.Message
+        except Exception as exc:   # can.CanError, OSError (no such device), ImportError (an interface's module)
+            raise CanSetupError(f"bus {self.name}: cannot open {self.spec.interface} channel "
+                                f"{self.spec.channel!r}: {exc}") from None
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        self.bus.send(self._message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+    def drain(self) -> list:
+        out = []
+        recv = self.bus.recv
+        while True:
+            m = recv(timeout=0.0)
+            if m is None:
+                return out
+            out.append(m)
+
+    def close(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            finally:
+                self.bus = None
+
+
+class _Axis:
+    """One joint's drive: conversion, the latest PDO data, the heartbeat, the state walk."""
+
+    def __init__(self, j: int, spec: Can402Axis, link: _Link, joint_type: str, settings: Can402Settings):
+        self.j, self.spec, self.link, self.node = j, spec, link, spec.node
+        self.k = spec.counts_per_unit()                 # counts per rad or m, signed
+        self.offset = spec.offset
+        speed = settings.plausible_speed_m_s if joint_type == "P" else settings.plausible_speed_rad_s
+        self.plausible_counts_s = speed * abs(self.k)
+        self.label = f"node {spec.node} on bus {link.name} (joint {j + 1})"
+        self.statusword = None          # last accepted
+        self.state: P.State | None = None
+        self.position = 0               # counts, last accepted
+        self.velocity = 0               # counts/s
+        self.sample_t = None            # time of the last accepted TPDO1 (plausibility bound)
+        self.fresh = False              # a TPDO1 accepted since the last resolution
+        self.missing = 0                # SYNCs in a row without a TPDO1
+        self.hb_t = None                # time of the last heartbeat
+        self.hb_state = None
+        self.target = 0                 # counts, sent in the RPDO
+        self.controlword = P.CW_SHUTDOWN
+
+    def to_si(self, counts: float) -> float:
+        return self.offset + counts / self.k
+
+    def to_counts(self, q: float) -> int:
+        c = round((q - self.offset) * self.k)
+        if not P.INT32_MIN <= c <= P.INT32_MAX:
+            raise ValueError(f"{self.label}: target {q:g} is {c} counts, outside int32")
+        return c
+
+
+@register("slave", "can402")
+class Can402Slave(SlaveDevice):
+    """A robot of CiA 402 CSP drives on CAN; see the module docstring."""
+
+    def __init__(self, name: str, n_joints: int, settings: Can402Settings, zenoh=None, can: CanSection | None = None,
+                 clock=None, workcell_name: str = "teleop-bridge", base_dir=None, joint_types=None):
+        super().__init__(name)
+        if can is None:
+            raise ValueError(f"{name}: driver can402 needs the workcell's [can] section")
+        self.n_joints = int(n_joints)
+        if len(settings.axes) != self.n_joints:
+            raise ValueError(f"{name}: {len(settings.axes)} axes for {self.n_joints} joints")
+        self.settings, self.can = settings, can
+        buses = {b.name: b for b in can.buses}
+        self.links: dict[str, _Link] = {}
+        types = list(joint_types) if joint_types is not None else [
+            "P" if a.lead_m is not None else "R" for a in settings.axes]
+        self.axes: list[_Axis] = []
+        for j, a in enumerate(settings.axes):
+            if a.bus not in buses:
+                raise ValueError(f"{name}: axis {j + 1}: no bus {a.bus!r} in [can]")
+            link = self.links.setdefault(a.bus, _Link(buses[a.bus]))
+            self.axes.append(_Axis(j, a, link, types[j], settings))
+        self._handlers: dict[tuple[str, int], tuple] = {}
+        for ax in self.axes:
+            n, b = ax.node, ax.link.name
+            self._handlers[(b, P.TPDO1_BASE + n)] = (self._tpdo1, ax)
+            self._handlers[(b, P.TPDO2_BASE + n)] = (self._tpdo2, ax)
+            self._handlers[(b, P.HEARTBEAT_BASE + n)] = (self._heartbeat, ax)
+            self._handlers[(b, P.EMCY_BASE + n)] = (self._emcy, ax)
+        self.bad: collections.Counter = collections.Counter()     # (bus, reason) -> frames
+        self._notices: list[str] = []
+        self._fault: str | None = None
+        self._fault_published = False
+        self._running = False           # every axis in OPERATION ENABLED, commands followed
+        self._walking = False           # walking the axes to OPERATION ENABLED (enable)
+        self._reset_edge = False
+        self._loop_started = False
+        self._pending_sync = False      # the SYNC of this cycle is still to be sent
+        self._syncs = 0                 # SYNCs sent since the last resolution
+        self._sync_t = 0.0
+        self._write_t = 0.0
+        self._stamp = 0.0
+        self._seq = 0
+        self._position = np.full(self.n_joints, np.nan)
+        self._velocity = np.zeros(self.n_joints)
+        self._prev = None               # (stamp, counts) of the last sample (velocity without TPDO2)
+        self.syncs_sent = 0
+        self.rpdos_sent = 0
+        self._sdo_wait: tuple | None = None   # (bus, cob) an SDO answer is awaited on
+
+    # ------------------------------------------------------------------ set-up (blocking)
+    def on_configure(self) -> None:
+        """Open the buses; per axis: NMT pre-operational, PDO mapping, CSP mode, heartbeat, NMT start."""
+        for link in self.links.values():
+            link.open()
+        t = self.can.sdo_timeout_s
+        for ax in self.axes:
+            n = ax.node
+            self._nmt(ax, P.NMT_PRE_OP)
+            steps = [
+                (P.RPDO1_COMM, 1, P.PDO_INVALID | (P.RPDO1_BASE + n), 4, "RPDO1 disable"),
+                (P.RPDO1_MAP, 0, 0, 1, "RPDO1 mapping clear"),
+                (P.RPDO1_MAP, 1, P.mapping_entry(P.CONTROLWORD, 0, 16), 4, "RPDO1 mapping 0x6040"),
+                (P.RPDO1_MAP, 2, P.mapping_entry(P.TARGET_POSITION, 0, 32), 4, "RPDO1 mapping 0x607A"),
+                (P.RPDO1_MAP, 0, 2, 1, "RPDO1 mapping count"),
+                (P.RPDO1_COMM, 2, P.SYNC_EVERY, 1, "RPDO1 transmission type"),
+                (P.RPDO1_COMM, 1, P.RPDO1_BASE + n, 4, "RPDO1 enable"),
+                (P.TPDO1_COMM, 1, P.PDO_INVALID | (P.TPDO1_BASE + n), 4, "TPDO1 disable"),
+                (P.TPDO1_MAP, 0, 0, 1, "TPDO1 mapping clear"),
+                (P.TPDO1_MAP, 1, P.mapping_entry(P.STATUSWORD, 0, 16), 4, "TPDO1 mapping 0x6041"),
+                (P.TPDO1_MAP, 2, P.mapping_entry(P.POSITION_ACTUAL, 0, 32), 4, "TPDO1 mapping 0x6064"),
+                (P.TPDO1_MAP, 0, 2, 1, "TPDO1 mapping count"),
+                (P.TPDO1_COMM, 2, P.SYNC_EVERY, 1, "TPDO1 transmission type (every SYNC)"),
+                (P.TPDO1_COMM, 1, P.TPDO1_BASE + n, 4, "TPDO1 enable"),
+                (P.TPDO2_COMM, 1, P.PDO_INVALID | (P.TPDO2_BASE + n), 4, "TPDO2 disable"),
+            ]
+            if self.settings.velocity_pdo:
+                steps += [
+                    (P.TPDO2_MAP, 0, 0, 1, "TPDO2 mapping clear"),
+                    (P.TPDO2_MAP, 1, P.mapping_entry(P.VELOCITY_ACTUAL, 0, 32), 4, "TPDO2 mapping 0x606C"),
+                    (P.TPDO2_MAP, 0, 1, 1, "TPDO2 mapping count"),
+                    (P.TPDO2_COMM, 2, P.SYNC_EVERY, 1, "TPDO2 transmission type (every SYNC)"),
+                    (P.TPDO2_COMM, 1, P.TPDO2_BASE + n, 4, "TPDO2 enable"),
+                ]
+            steps += [(P.MODES_OF_OPERATION, 0, P.MODE_CSP, 1, "mode of operation 0x6060 = 8 (CSP)"),
+                      (P.HEARTBEAT_PRODUCER, 0, ax.spec.heartbeat_ms, 2,
+                       f"heartbeat producer 0x1017 = {ax.spec.heartbeat_ms} ms")]
+            for index, sub, value, size, what in steps:
+                self._sdo_write(ax, index, sub, value, size, what, t)
+            mode = self._sdo_read(ax, P.MODES_DISPLAY, 0, "mode display 0x6061", t)
+            mode = mode - 256 if mode > 127 else mode
+            if mode != P.MODE_CSP:
+                raise CanSetupError(f"{ax.label}: mode of operation display 0x6061 is {mode} after setting 0x6060 "
+                                    "= 8: the drive does not run cyclic synchronous position (CSP)")
+        for ax in self.axes:
+            ax.hb_state = None
+            self._nmt(ax, P.NMT_START)
+        self._wait(lambda: all(ax.hb_state == P.HB_OPERATIONAL for ax in self.axes), self.can.state_timeout_s,
+                   lambda: "NMT start: no heartbeat saying operational from " + ", ".join(
+                       f"{ax.label} (last: {P.HB_NAMES.get(ax.hb_state, 'none') if ax.hb_state is not None else 'none'})"
+                       for ax in self.axes if ax.hb_state != P.HB_OPERATIONAL)
+                   + f" within {self.can.state_timeout_s:g} s")
+
+    def on_activate(self) -> None:
+        """Target = actual position on every axis, then the 402 walk to OPERATION ENABLED by PDOs."""
+        for ax in self.axes:
+            pos = self._sdo_read(ax, P.POSITION_ACTUAL, 0, "position actual 0x6064", self.can.sdo_timeout_s)
+            ax.position = ax.target = pos - (1 << 32) if pos >= 1 << 31 else pos
+        self._fault = None
+        self.status = DeviceStatus()
+        self._begin_walk()
+        t_end = time.monotonic() + self.can.state_timeout_s
+        while True:
+            now = time.monotonic()
+            self._poll(now)
+            self._resolve(now, setup=True)
+            if self._fault is not None:
+                raise CanSetupError(f"while enabling: {self._fault}")
+            self._walk_step()
+            if not self._walking:
+                break
+            if now > t_end:
+                raise CanSetupError("402 state walk to OPERATION ENABLED timed out after "
+                                    f"{self.can.state_timeout_s:g} s: " + self._walk_report())
+            self._send_cycle(now)
+            time.sleep(SETUP_CYCLE_S)
+        self._loop_started = False
+
+    def _walk_report(self) -> str:
+        return ", ".join(f"{ax.label} in {ax.state.value if ax.state else 'no statusword'} "
+                         f"(controlword 0x{ax.controlword:04X} sent)"
+                         for ax in self.axes if ax.state is not P.State.OPERATION_ENABLED)
+
+    def _nmt(self, ax: _Axis, command: int) -> None:
+        try:
+            ax.link.send(P.NMT_ID, bytes([command, ax.node]))
+        except Exception as exc:
+            raise CanSetupError(f"{ax.label}: NMT 0x{command:02X}: send failed: {exc}") from None
+
+    def _sdo(self, ax: _Axis, request: bytes, what: str, timeout: float) -> bytes:
+        cob = P.SDO_TX_BASE + ax.node
+        try:
+            ax.link.send(P.SDO_RX_BASE + ax.node, request)
+        except Exception as exc:
+            raise CanSetupError(f"{ax.label}: SDO {what}: send failed: {exc}") from None
+        t_end = time.monotonic() + timeout
+        while True:
+            left = t_end - time.monotonic()
+            if left <= 0.0:
+                raise CanSetupError(f"{ax.label}: SDO {what}: no answer within {timeout:g} s")
+            m = ax.link.bus.recv(timeout=min(left, 0.05))
+            if m is None:
+                continue
+            if not m.is_error_frame and not m.is_extended_id and m.arbitration_id == cob and len(m.data) == 8 \
+                    and m.data[1] == request[1] and m.data[2] == request[2] and m.data[3] == request[3]:
+                data = bytes(m.data)
+                if data[0] == P.SDO_ABORT:
+                    code = int.from_bytes(data[4:8], "little")
+                    raise CanSetupError(f"{ax.label}: SDO {what}: aborted {P.abort_text(code)}")
+                return data
+            self._frame(ax.link, m, time.monotonic())
+
+    def _sdo_write(self, ax, index, sub, value, size, what, timeout) -> None:
+        data = self._sdo(ax, P.sdo_download(index, sub, value, size), f"write 0x{index:04X}:{sub:02X} ({what})",
+                         timeout)
+        if data[0] != 0x60:
+            raise CanSetupError(f"{ax.label}: SDO write 0x{index:04X}:{sub:02X} ({what}): unexpected answer "
+                                f"0x{data[0]:02X}")
+
+    def _sdo_read(self, ax, index, sub, what, timeout) -> int:
+        data = self._sdo(ax, P.sdo_upload(index, sub), f"read 0x{index:04X}:{sub:02X} ({what})", timeout)
+        cs = data[0]
+        if cs & 0xE0 != 0x40 or not cs & 0x02:
+            raise CanSetupError(f"{ax.label}: SDO read 0x{index:04X}:{sub:02X} ({what}): not an expedited answer "
+                                f"(0x{cs:02X})")
+        n = 4 - ((cs >> 2) & 3) if cs & 0x01 else 4
+        return int.from_bytes(data[4:4 + n], "little")
+
+    def _wait(self, pred, timeout: float, why) -> None:
+        t_end = time.monotonic() + timeout
+        while not pred():
+            if time.monotonic() > t_end:
+                raise CanSetupError(why())
+            for link in self.links.values():
+                m = link.bus.recv(timeout=0.005)
+                if m is not None:
+                    self._frame(link, m, time.monotonic())
+
+    # ------------------------------------------------------------------ frames in
+    def _poll(self, now: float) -> None:
+        for link in self.links.values():
+            frames = link.drain()
+            bad_before = sum(v for (b, _), v in self.bad.items() if b == link.name)
+            for m in frames:
+                self._frame(link, m, now)
+            bad_after = sum(v for (b, _), v in self.bad.items() if b == link.name)
+            if bad_after == bad_before and link.burst:
+                if link.burst > 1:
+                    self._notices.append(f"bus {link.name}: {link.burst} bad frames in that burst")
+                link.burst = 0
+
+    def _bad(self, link: _Link, reason: str, cob: int) -> None:
+        self.bad[(link.name, reason)] += 1
+        if link.burst == 0:
+            self._notices.append(f"bus {link.name}: frame 0x{cob:03X} rejected ({reason}); never used as a "
+                                 "reading, later ones are counted")
+        link.burst += 1
+
+    def _frame(self, link: _Link, m, now: float) -> None:
+        cob = m.arbitration_id
+        if m.is_error_frame:
+            problem = P.error_frame_problem(cob, bytes(m.data))
+            if problem is not None:
+                self._trip(f"bus {link.name}: {problem} (controller error frame)")
+            else:
+                self._bad(link, "error frame", cob)
+            return
+        if m.is_extended_id or m.is_remote_frame:
+            return self._bad(link, "extended or remote frame", cob)
+        h = self._handlers.get((link.name, cob))
+        if h is not None:
+            return h[0](h[1], bytes(m.data), now)
+        if cob == P.SYNC_ID:
+            return self._bad(link, "SYNC from another producer", cob)
+        if P.SDO_TX_BASE < cob < P.SDO_TX_BASE + 128:
+            return self._bad(link, "unexpected SDO answer", cob)
+        self._bad(link, "unknown COB-ID", cob)
+
+    def _tpdo1(self, ax: _Axis, data: bytes, now: float) -> None:
+        if len(data) != 6:
+            return self._bad(ax.link, "wrong DLC", P.TPDO1_BASE + ax.node)
+        sw, pos = P.decode_tpdo1(data)
+        st = P.state_of(sw)
+        if st is None:
+            return self._bad(ax.link, "garbage TPDO (statusword is no 402 state)", P.TPDO1_BASE + ax.node)
+        if ax.sample_t is not None:
+            bound = ax.plausible_counts_s * (max(now - ax.sample_t, 0.0) + PLAUSIBLE_SLACK_S)
+            if abs(pos - ax.position) > bound:
+                return self._bad(ax.link, "garbage TPDO (implausible position jump)", P.TPDO1_BASE + ax.node)
+        ax.statusword, ax.state, ax.position, ax.sample_t, ax.fresh = sw, st, pos, now, True
+        if self._running and self._fault is None:
+            if st is not P.State.OPERATION_ENABLED:
+                self._trip(f"{ax.label}: statusword 0x{sw:04X} ({st.value}): left OPERATION ENABLED")
+            elif sw & P.SW_FOLLOWING_ERROR:
+                self._trip(f"{ax.label}: following error (statusword 0x{sw:04X}, bit 13)")
+
+    def _tpdo2(self, ax: _Axis, data: bytes, now: float) -> None:
+        if not self.settings.velocity_pdo:
+            return self._bad(ax.link, "TPDO2 not configured", P.TPDO2_BASE + ax.node)
+        if len(data) != 4:
+            return self._bad(ax.link, "wrong DLC", P.TPDO2_BASE + ax.node)
+        v = P.decode_tpdo2(data)
+        if abs(v) > 2.0 * ax.plausible_counts_s:
+            return self._bad(ax.link, "garbage TPDO (implausible velocity)", P.TPDO2_BASE + ax.node)
+        ax.velocity = v
+
+    def _heartbeat(self, ax: _Axis, data: bytes, now: float) -> None:
+        if len(data) != 1:
+            return self._bad(ax.link, "wrong DLC", P.HEARTBEAT_BASE + ax.node)
+        state = data[0] & 0x7F
+        if state not in P.HB_NAMES:
+            return self._bad(ax.link, "garbage heartbeat", P.HEARTBEAT_BASE + ax.node)
+        ax.hb_t, ax.hb_state = now, state
+        if (self._running or self._walking) and self._loop_started and state != P.HB_OPERATIONAL:
+            self._trip(f"{ax.label}: left NMT operational (heartbeat says {P.HB_NAMES[state]})")
+
+    def _emcy(self, ax: _Axis, data: bytes, now: float) -> None:
+        if len(data) != 8:
+            return self._bad(ax.link, "wrong DLC", P.EMCY_BASE + ax.node)
+        code, reg = int.from_bytes(data[0:2], "little"), data[2]
+        if code == 0:
+            self._notices.append(f"{ax.label}: EMCY error reset")
+            return
+        self._trip(f"{ax.label}: EMCY {P.emcy_text(code, reg)}")
+
+    # ------------------------------------------------------------------ faults and the walk
+    def _trip(self, reason: str) -> None:
+        """Latch a FAULT (the first reason is kept): every axis quick-stop, targets frozen."""
+        if self._fault is None:
+            self._fault = reason
+            self.status = DeviceStatus(False, reason)
+            self._notices.append(f"FAULT: {reason}; every drive told to quick-stop; enable to recover")
+        self._running = self._walking = False
+        for ax in self.axes:
+            ax.controlword = P.CW_QUICK_STOP
+
+    def _begin_walk(self) -> None:
+        self._walking, self._running, self._reset_edge = True, False, False
+
+    def _walk_step(self) -> None:
+        """One step of every axis towards OPERATION ENABLED, target = actual (no jump)."""
+        done = True
+        self._reset_edge = not self._reset_edge
+        for ax in self.axes:
+            ax.target = ax.position
+            if ax.state is P.State.OPERATION_ENABLED:
+                ax.controlword = P.CW_ENABLE_OPERATION
+                continue
+            done = False
+            if ax.state is not None:
+                cw = P.next_controlword(ax.state, self._reset_edge)
+                if cw is not None:
+                    ax.controlword = cw
+        if done:
+            self._walking, self._running = False, True
+
+    def _resolve(self, now: float, setup: bool = False) -> bool:
+        """After a drain: per axis, was there a TPDO since the last SYNCs? Heartbeats in time?
+        True if every axis answered (a complete sample)."""
+        complete = True
+        for ax in self.axes:
+            if ax.fresh:
+                ax.missing = 0
+            else:
+                complete = False
+                ax.missing += self._syncs
+            ax.fresh = False
+            if setup:
+                continue
+            if ax.missing >= TPDO_MISSING_SYNCS and (self._running or self._walking):
+                self._trip(f"{ax.label}: no TPDO for {ax.missing} SYNCs")
+            if ax.hb_t is not None and now - ax.hb_t > ax.spec.heartbeat_timeout_s:
+                self._trip(f"{ax.label}: heartbeat lost (none for {(now - ax.hb_t) * 1e3:.1f} ms, timeout "
+                           f"{ax.spec.heartbeat_timeout_s * 1e3:.0f} ms)")
+        self._syncs = 0
+        return complete
+
+    # ------------------------------------------------------------------ frames out
+    def _send_cycle(self, now: float) -> None:
+        """Every axis its RPDO, then one SYNC per bus."""
+        what = ""
+        try:
+            for ax in self.axes:
+                what = f"RPDO1 to {ax.label}"
+                ax.link.send(P.RPDO1_BASE + ax.node, P.encode_rpdo(ax.controlword, ax.target))
+                self.rpdos_sent += 1
+            for link in self.links.values():
+                what = f"SYNC on bus {link.name}"
+                link.send(P.SYNC_ID, b"")
+                self.syncs_sent += 1
+        except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue)
+            self._trip(f"{what}: send failed: {exc}")
+            raise RuntimeError(self._fault) from None
+        self._syncs += 1
+        self._sync_t = now
+
+    # ------------------------------------------------------------------ the loop
+    def on_read(self, now: float) -> SlaveSnapshot:
+        if not self._loop_started:         # first read of the loop: the bridge clock starts here
+            self._loop_started = True
+            self._sync_t = self._write_t = now
+            for ax in self.axes:
+                ax.hb_t = now
+                ax.sample_t = None
+        self._poll(now)
+        complete = self._resolve(now)
+        if complete:
+            pos = np.fromiter((ax.to_si(ax.position) for ax in self.axes), float, self.n_joints)
+            stamp = now
+            if self.settings.velocity_pdo:
+                vel = np.fromiter((ax.velocity / ax.k for ax in self.axes), float, self.n_joints)
+            elif self._prev is not None and stamp > self._prev[0]:
+                vel = (pos - self._prev[1]) / (stamp - self._prev[0])
+            else:
+                vel = np.zeros(self.n_joints)
+            self._prev = (stamp, pos)
+            self._position, self._velocity, self._stamp = pos, vel, stamp
+            self._seq += 1
+        elif self._fault is not None and self._stamp > 0.0 and not self._fault_published:
+            # the fault is news: published as a sample of its own (the last positions, stamped now)
+            # so that the bridge reports the driver's reason rather than a stale sample
+            self._stamp = now
+            self._seq += 1
+        self._fault_published = self._fault is not None
+        if self._walking and self._fault is None:
+            self._walk_step()
+        if self._pending_sync:          # the last cycle wrote nothing: its RPDOs (held) and SYNC now
+            try:
+                self._send_cycle(now)
+            except RuntimeError:
+                pass
+        self._pending_sync = True
+        return SlaveSnapshot(self._stamp, self._position.copy(), self._velocity.copy(), self._state(), True,
+                             self._seq)
+
+    def _state(self) -> OperatingState:
+        if self._fault is not None:
+            return OperatingState.FAULT
+        return OperatingState.ENABLED if self._running else OperatingState.DISABLED
+
+    def on_write(self, now: float, command: SlaveCommand) -> None:
+        if self._running and self._fault is None:
+            pos = np.asarray(command.position, float)
+            if pos.shape != (self.n_joints,) or not np.all(np.isfinite(pos)):
+                raise ValueError("servo_jp: not finite or wrong length; not sent")
+            targets = [ax.to_counts(float(q)) for ax, q in zip(self.axes, pos)]
+            dt = max(now - self._write_t, 0.0) + PLAUSIBLE_SLACK_S
+            for ax, c in zip(self.axes, targets):
+                if abs(c - ax.target) > ax.plausible_counts_s * dt:
+                    raise ValueError(f"servo_jp: {ax.label}: target moves {abs(c - ax.target) / abs(ax.k):.4g} "
+                                     f"in {dt * 1e3:.1f} ms, faster than the plausible speed; not sent")
+            for ax, c in zip(self.axes, targets):
+                ax.target, ax.controlword = c, P.CW_ENABLE_OPERATION
+        # faulted: quick-stop and the frozen targets; walking: the walk's controlwords, target = actual
+        self._write_t = now
+        self._pending_sync = False
+        self._send_cycle(now)
+
+    def on_request_state(self, command: str) -> None:
+        if command == "enable":
+            if self._running and self._fault is None:
+                return
+            self._fault = None
+            self.status = DeviceStatus()
+            for ax in self.axes:     # a heartbeat that is still missing trips again at the next read
+                ax.missing = 0
+            self._begin_walk()
+        elif command == "disable":
+            self._running = self._walking = False
+            for ax in self.axes:
+                ax.controlword = P.CW_SHUTDOWN
+                ax.target = ax.position
+
+    def not_ready(self, now: float, timeout_s: float) -> str | None:
+        if self._walking:
+            return "402 state walk: " + (self._walk_report() or "finishing")
+        for ax in self.axes:
+            if ax.hb_state is not None and ax.hb_state != P.HB_OPERATIONAL:
+                return (f"{ax.label} is NMT {P.HB_NAMES.get(ax.hb_state)}: restart the bridge to configure it "
+                        "again")
+        return None
+
+    def take_notices(self) -> list[str]:
+        out, self._notices = self._notices, []
+        return out
+
+    def on_deactivate(self) -> None:
+        """Shutdown (0x06) to every drive: power stage off, the brakes hold."""
+        for ax in self.axes:
+            ax.controlword, ax.target = P.CW_SHUTDOWN, ax.position
+        self._running = self._walking = False
+        if all(link.bus is not None for link in self.links.values()):
+            try:
+                self._send_cycle(time.monotonic())
+            except RuntimeError:
+                pass
+
+    def on_shutdown(self) -> None:
+        for link in self.links.values():
+            link.close()
+
+    @property
+    def fault_reason(self) -> str | None:
+        return self._fault
+
+    @property
+    def targets(self) -> list[int]:
+        """The target positions (counts) the next RPDOs carry."""
+        return [ax.target for ax in self.axes]

@@ -1,0 +1,376 @@
+"""The can402 driver against simulated CiA 402 drives on python-can ``virtual`` (one process,
+simulated clock, every frame handled in order): set-up, a bridge built from a CAN workcell
+following on the drives, each fault injected one at a time, recovery only on enable, a fuzz run
+of bad frames, and the bus-load rule."""
+import itertools
+import pathlib
+import time
+import tomllib
+
+import numpy as np
+import pytest
+
+can = pytest.importorskip("can")
+
+from bridge import assemble as A  # noqa: E402
+from bridge import workcell as W  # noqa: E402
+from bridge.events import Level  # noqa: E402
+from bridge.teleop import Bridge, TeleopState  # noqa: E402
+from conftest import CONFIGS  # noqa: E402
+from drivers.base import OperatingState, SlaveCommand  # noqa: E402
+from drivers.can402 import protocol as P  # noqa: E402
+from drivers.can402 import settings as S  # noqa: E402
+from sim_backends import sim_can  # noqa: E402
+
+_channels = itertools.count()
+
+
+def _data(velocity_pdo=True, sdo_timeout=0.5) -> dict:
+    """infant-can.toml with its buses on fresh virtual channels (no frame of another test)."""
+    data = tomllib.loads((CONFIGS / "infant-can.toml").read_text())
+    for b in data["can"]["buses"]:
+        b["interface"], b["channel"] = "virtual", f"t-can402-{next(_channels)}"
+    data["can"]["sdo_timeout_s"] = sdo_timeout
+    for r in data["robots"]:
+        r["device"]["velocity_pdo"] = velocity_pdo
+    return data
+
+
+def _wc(**kw) -> W.Workcell:
+    return W.parse(_data(**kw), "infant-can.toml", base_dir=CONFIGS)
+
+
+class Rig:
+    """A bridge built by bridge.assemble from the CAN workcell, its simulated drives, and the cycle."""
+
+    def __init__(self, wc=None):
+        self.wc = wc or _wc()
+        self.net = sim_can.network_for(self.wc)
+        self.system = A.build(self.wc)
+        s = self.system
+        self.b = Bridge(s.scene, s.slaves, s.masters, s.pairs, s.params)
+        self.dt = self.wc.loop.period_s
+        self.k = 0
+        self.sent: list[list[list[int]]] = []     # per cycle, per slave: the RPDO targets
+
+    def start(self):
+        with self.net.serving():
+            assert self.b.startup(), [e.message for e in self.b.events]
+        self.b.enable()
+
+    def cycle(self, n=1):
+        b = self.b
+        for _ in range(n):
+            t = 1.0 + self.k * self.dt
+            b.read(self.k, t)
+            b.update()
+            b.write()
+            b.publish()
+            self.sent.append([list(dev.targets) for dev in self.system.slaves])
+            self.net.pump(t)
+            self.k += 1
+
+    def until(self, pred, limit, what):
+        for _ in range(limit):
+            if pred():
+                return self.k
+            self.cycle()
+        pytest.fail(f"not {what} after {limit} cycles: {self.b.state}; "
+                    f"{[e.message for e in self.b.events][-5:]}")
+
+    def close(self):
+        for dev in self.system.slaves:
+            dev.shutdown()
+        self.net.close()
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def _following(rig):
+    rig.start()
+    rig.until(lambda: rig.b.state is TeleopState.FOLLOWING, 3000, "FOLLOWING")
+    rig.cycle(100)
+    assert rig.b.state is TeleopState.FOLLOWING
+
+
+# ----------------------------------------------------------------------------- set-up
+def test_configure_maps_the_pdos_sets_csp_and_heartbeat_and_activate_enables_without_a_jump():
+    wc = _wc()
+    net = sim_can.network_for(wc)
+    dev = A.build(wc).slaves[0]
+    try:
+        before = {d.node: (bus, d.position()) for bus, ds in net.drives.items() for d in ds if bus.startswith("left")}
+        with net.serving():
+            assert dev.configure().ok, dev.status.message
+            assert dev.activate().ok, dev.status.message
+        for bus, ds in net.drives.items():
+            if not bus.startswith("left"):
+                continue
+            for d in ds:
+                n = d.node
+                assert d.nmt == P.HB_OPERATIONAL and d.state is P.State.OPERATION_ENABLED
+                assert d.od[(P.RPDO1_COMM, 1)] == 0x200 + n and d.od[(P.RPDO1_COMM, 2)] == 1
+                assert [d.od[(P.RPDO1_MAP, s)] for s in range(3)] == [2, 0x60400010, 0x607A0020]
+                assert d.od[(P.TPDO1_COMM, 1)] == 0x180 + n and d.od[(P.TPDO1_COMM, 2)] == 1
+                assert [d.od[(P.TPDO1_MAP, s)] for s in range(3)] == [2, 0x60410010, 0x60640020]
+                assert [d.od[(P.TPDO2_MAP, s)] for s in range(2)] == [1, 0x606C0020]
+                assert d.od[(P.MODES_OF_OPERATION, 0)] == 8 and d.od[(P.MODES_DISPLAY, 0)] == 8
+                assert d.od[(P.HEARTBEAT_PRODUCER, 0)] == 10       # 30 ms timeout / 3
+                # no jump: every target the drive got while enabled is where it stood
+                assert d.targets and set(d.targets) == {before[n][1]}
+        snap = dev.read(1.0)
+        assert snap.state is OperatingState.ENABLED
+    finally:
+        dev.shutdown()
+        net.close()
+
+
+def test_a_node_that_does_not_answer_is_named_with_the_step():
+    wc = _wc(sdo_timeout=0.05)
+    net = sim_can.network_for(wc)
+    net.drives["left-b"] = [d for d in net.drives["left-b"] if d.node != 6]
+    dev = A.build(wc).slaves[0]
+    try:
+        with net.serving():
+            st = dev.configure()
+        assert not st.ok
+        assert "node 6 on bus left-b (joint 6)" in st.message
+        assert "SDO write 0x1400:01 (RPDO1 disable): no answer within 0.05 s" in st.message
+    finally:
+        dev.shutdown()
+        net.close()
+
+
+def test_a_drive_without_csp_is_refused_after_reading_0x6061():
+    wc = _wc()
+    net = sim_can.network_for(wc)
+    net.drive("left-a", 3).csp_supported = False
+    dev = A.build(wc).slaves[0]
+    try:
+        with net.serving():
+            st = dev.configure()
+        assert not st.ok and "node 3 on bus left-a" in st.message and "0x6061 is 1" in st.message
+    finally:
+        dev.shutdown()
+        net.close()
+
+
+def test_a_drive_stuck_in_its_walk_names_node_and_state():
+    wc = W.parse({**_data(), "can": {**_data()["can"], "state_timeout_s": 0.1}}, "x.toml", base_dir=CONFIGS)
+    net = sim_can.network_for(wc)
+    stuck = net.drive("left-b", 7)
+    stuck._controlword = lambda cw: None         # never leaves SWITCH ON DISABLED
+    dev = A.build(wc).slaves[0]
+    try:
+        with net.serving():
+            assert dev.configure().ok
+            st = dev.activate()
+        assert not st.ok
+        assert "node 7 on bus left-b (joint 7) in SWITCH ON DISABLED" in st.message and "timed out" in st.message
+    finally:
+        dev.shutdown()
+        net.close()
+
+
+# ----------------------------------------------------------------------------- following
+def test_the_bridge_follows_on_simulated_can_drives(rig):
+    _following(rig)
+    rig.cycle(400)
+    b = rig.b
+    assert b.state is TeleopState.FOLLOWING
+    for i, dev in enumerate(rig.system.slaves):
+        snap = dev.read(1.0 + rig.k * rig.dt)
+        # the readings are the drives' encoders through the configured conversion
+        side = "left" if i == 0 else "right"
+        for j, ax in enumerate(rig.wc.robots[i].device.axes):
+            d = rig.net.drive(ax.bus, ax.node)
+            assert snap.position[j] == pytest.approx(ax.offset + d.position() / ax.counts_per_unit(), abs=1e-5), side
+        assert np.abs(snap.position - b.q_cmd[i]).max() < 0.05
+        assert sum(dev.bad.values()) == 0, dev.bad
+    moved = np.ptp(np.array([c[0] for c in rig.sent[-400:]]), axis=0)
+    assert moved.max() > 0, "the targets sent to the drives never moved"
+    assert not [e for e in b.events if e.level is Level.FAULT]
+
+
+# ----------------------------------------------------------------------------- faults
+def _send_failure(rig, d):
+    link = rig.system.slaves[0].links["left-b"]
+
+    def fail(msg, timeout=None):
+        raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
+    link.bus.send = fail
+
+
+FAULTS = {
+    # name: (inject, expected text in the fault event, cycles after injection before the deadline counts)
+    "emcy": (lambda rig, d: d.inject("emcy", 0x2310, 0x03), "node 5 on bus left-b (joint 5): EMCY 0x2310 output "
+             "current, error register 0x03 (generic, current)", 0),
+    "following_error": (lambda rig, d: d.inject("following_error"), "node 5 on bus left-b (joint 5): EMCY 0x8611 "
+                        "following error", 0),
+    "following_error_bit": (lambda rig, d: d.inject("following_error_bit"), "node 5 on bus left-b (joint 5): "
+                            "following error (statusword 0x", 0),
+    "leave_enabled": (lambda rig, d: d.inject("leave_enabled"), "node 5 on bus left-b (joint 5): statusword 0x0240 "
+                      "(SWITCH ON DISABLED): left OPERATION ENABLED", 0),
+    "heartbeat_loss": (lambda rig, d: d.inject("heartbeat_loss"), "node 5 on bus left-b (joint 5): heartbeat lost",
+                       15),
+    "tpdo_loss": (lambda rig, d: d.inject("tpdo_loss"), "node 5 on bus left-b (joint 5): no TPDO for 3 SYNCs", 2),
+    "bus_off": (lambda rig, d: d.inject("bus_off"), "bus left-b: bus-off", 0),
+    "send_failure": (_send_failure, "RPDO1 to node 5 on bus left-b (joint 5): send failed", 0),
+}
+
+
+@pytest.mark.parametrize("name", list(FAULTS))
+def test_each_fault_is_a_safe_state_within_3_cycles_naming_node_and_reason_recovery_only_on_enable(rig, name):
+    inject, text, grace = FAULTS[name]
+    _following(rig)
+    d = rig.net.drive("left-b", 5)
+    k0 = rig.k
+    inject(rig, d)
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, grace + 3, "FAULT")
+    k_fault = rig.k
+    faults = [e for e in rig.b.events if e.level is Level.FAULT]
+    assert len(faults) == 1, [e.message for e in faults]
+    assert text in faults[0].message, faults[0].message
+    assert faults[0].source == "left"
+    # from the cycle the fault was seen: no RPDO target that moves, on any axis of that robot
+    rig.cycle(50)
+    frozen = rig.sent[k_fault - 1 - 0][0]
+    for targets in rig.sent[k_fault:]:
+        assert targets[0] == frozen
+    # every other drive of the robot was told to quick-stop (and stopped following)
+    dev = rig.system.slaves[0]
+    assert all(ax.controlword == P.CW_QUICK_STOP for ax in dev.axes)
+    if name != "send_failure":
+        for ax in rig.wc.robots[0].device.axes:
+            dd = rig.net.drive(ax.bus, ax.node)
+            if dd is not d:
+                assert dd.state in (P.State.QUICK_STOP_ACTIVE, P.State.SWITCH_ON_DISABLED), (ax.node, dd.state)
+    # no recovery without an explicit enable
+    assert rig.b.state is TeleopState.FAULT and dev.read(1.0 + rig.k * rig.dt).state is OperatingState.FAULT
+    # the cause goes away; enable: fault reset and the walk, back to following
+    d.clear()
+    if name == "send_failure":
+        del dev.links["left-b"].bus.send     # the instance attribute: the class's send again
+    rig.b.enable()
+    rig.until(lambda: rig.b.state in (TeleopState.ALIGNING, TeleopState.FOLLOWING), 2000, "re-enabled")
+    assert all(rig.net.drive(ax.bus, ax.node).state is P.State.OPERATION_ENABLED for ax in rig.wc.robots[0].device.axes)
+    assert k0 < k_fault
+
+
+# ----------------------------------------------------------------------------- bad frames
+def _bad_frames(rng, n):
+    """Unknown COB-IDs, wrong DLCs on our COB-IDs, TPDOs with garbage data, another SYNC producer."""
+    ours = [0x180 + 5, 0x280 + 5, 0x700 + 5, 0x080 + 5, 0x180 + 6, 0x180 + 7]
+    unknown = [c for c in range(0x001, 0x800) if c not in {0x080, 0x185, 0x186, 0x187, 0x285, 0x286, 0x287, 0x705,
+                                                          0x706, 0x707, 0x085, 0x086, 0x087, 0x000}]
+    for i in range(n):
+        kind = i % 4
+        if kind == 0:
+            cob = int(rng.choice(unknown))
+            yield cob, bytes(rng.integers(0, 256, int(rng.integers(0, 9)), dtype=np.uint8))
+        elif kind == 1:
+            cob = int(rng.choice(ours))
+            good = {0x185: 6, 0x186: 6, 0x187: 6, 0x285: 4, 0x705: 1, 0x085: 8}[cob]
+            dlc = int(rng.choice([x for x in range(9) if x != good]))
+            yield cob, bytes(rng.integers(0, 256, dlc, dtype=np.uint8))
+        elif kind == 2:
+            # a TPDO1 with a statusword that is no 402 state, or a position far from the drive's
+            node = int(rng.choice([5, 6, 7]))
+            if rng.integers(2):
+                sw = int(rng.choice([0x0001, 0x0010, 0x0022, 0x0025, 0x002F, 0x0061, 0x0067]))
+                yield 0x180 + node, P.encode_tpdo1(sw, int(rng.integers(-2**31, 2**31)))
+            else:
+                yield 0x180 + node, P.encode_tpdo1(0x0227, int(rng.choice([-1, 1])) * int(rng.integers(10**8, 2**31)))
+        else:
+            yield P.SYNC_ID, b""
+
+
+def test_fuzz_100k_bad_frames_are_counted_and_never_a_reading(rig):
+    """100 000 bad frames on bus left-b (nodes 5-7) of a following bridge: each counted by reason,
+    none a joint reading (the snapshots stay the drives' encoders), the bridge keeps following."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    spam = can.Bus(interface="virtual", channel=rig.wc.can.buses[1].channel)
+    try:
+        rng = np.random.default_rng(12)
+        frames = list(_bad_frames(rng, 100_000))
+        per_cycle = 250
+        t0 = time.monotonic()
+        for i in range(0, len(frames), per_cycle):
+            for cob, data in frames[i:i + per_cycle]:
+                spam.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+            rig.cycle()
+            snap = dev.read(1.0 + rig.k * rig.dt)   # re-read: the same snapshot as the bridge's
+            for j, ax in enumerate(rig.wc.robots[0].device.axes):
+                d = rig.net.drive(ax.bus, ax.node)
+                assert snap.position[j] == pytest.approx(ax.offset + d.position() / ax.counts_per_unit(), abs=1e-5)
+        wall = time.monotonic() - t0
+        rig.cycle(5)
+        assert sum(dev.bad.values()) == len(frames), dev.bad
+        reasons = {r for (_, r) in dev.bad}
+        assert {"unknown COB-ID", "wrong DLC", "SYNC from another producer"} <= reasons
+        assert any(r.startswith("garbage TPDO") for r in reasons)
+        assert rig.b.state is TeleopState.FOLLOWING, [e.message for e in rig.b.events][-3:]
+        assert wall < 120
+    finally:
+        spam.shutdown()
+
+
+# ----------------------------------------------------------------------------- bus load
+def test_frame_bits_with_worst_case_stuffing():
+    assert S.frame_bits(0) == 55 and S.frame_bits(1) == 65 and S.frame_bits(4) == 95 and S.frame_bits(6) == 115
+    assert S.frame_bits(8) == 135
+
+
+def test_seven_axes_at_1khz_on_one_1mbit_bus_are_rejected_naming_the_bus_its_load_and_what_to_change():
+    data = _data()
+    data["loop"]["period_s"] = 0.001
+    data["teleop"] = {"master_timeout_s": 0.003, "slave_timeout_s": 0.003}
+    for r in data["robots"]:
+        for a in r["device"]["axes"]:
+            a["bus"] = f"{r['name']}-a"
+    with pytest.raises(W.ConfigError) as info:
+        W.parse(data, "run.toml", base_dir=CONFIGS)
+    text = str(info.value)
+    # 7 x (115 + 115 + 95) + 55 bits per 1 ms cycle + 7 heartbeats of 65 bits every 10 ms
+    load = (7 * 325 + 55) * 1000 + 7 * 6500
+    assert f"run.toml: can.buses[0]: bus 'left-a' would be loaded {load / 1e4:.1f} % at 1000 Hz (7 axes" in text
+    assert "put at most 2 axes on it (move 5 to another bus)" in text
+    assert "or set velocity_pdo = false" in text
+    assert "can.buses[2]: bus 'right-a'" in text
+
+
+def test_the_shipped_split_config_is_accepted_with_its_loads():
+    wc = W.load(CONFIGS / "infant-can.toml")
+    loads = {}
+    for b in wc.can.buses:
+        axes = [(a, r.device.velocity_pdo) for r in wc.robots for a in r.device.axes if a.bus == b.name]
+        loads[b.name] = S.bus_load(b.name, b.bitrate, wc.loop.period_s, axes).load
+    assert loads == pytest.approx({"left-a": 0.7035, "left-b": 0.5345, "right-a": 0.7035, "right-b": 0.5345}, abs=1e-4)
+    assert max(loads.values()) <= S.BUS_LOAD_LIMIT
+
+
+@pytest.mark.parametrize("change, key, message", [
+    (lambda d: d["robots"][0]["device"]["axes"][1].update(node=1), "robots[0].device.axes[1].node",
+     "node 1 on bus 'left-a' is already robots[0].device.axes[0]"),
+    (lambda d: d["robots"][0]["device"]["axes"][1].update(bus="nope"), "robots[0].device.axes[1].bus",
+     "no bus 'nope'; buses: left-a, left-b, right-a, right-b"),
+    (lambda d: d["robots"][0]["device"]["axes"].pop(), "robots[0].device.axes",
+     "expected 7 axes (one per joint of infant_arm, in joint order), found 6"),
+    (lambda d: d["robots"][1]["device"]["axes"][0].update(bus="left-a", node=9), "robots[1].device.axes[0].bus",
+     "bus 'left-a' already carries robot 'left': one robot per bus"),
+    (lambda d: d["robots"][0]["device"]["axes"][0].update(lead_m=0.002), "robots[0].device.axes[0].lead_m",
+     "joint 1 is revolute: drop lead_m"),
+    (lambda d: d.pop("can"), "can", "a workcell with can402 robots needs a [can] section"),
+])
+def test_can_rules_of_the_whole_file(change, key, message):
+    data = _data()
+    change(data)
+    with pytest.raises(W.ConfigError) as info:
+        W.parse(data, "run.toml", base_dir=CONFIGS)
+    assert any(e.path == key and message in e.message for e in info.value.errors), str(info.value)
