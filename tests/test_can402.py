@@ -266,8 +266,11 @@ def test_each_fault_is_a_safe_state_within_3_cycles_naming_node_and_reason_recov
 def _bad_frames(rng, n):
     """Unknown COB-IDs, wrong DLCs on our COB-IDs, TPDOs with garbage data, another SYNC producer."""
     ours = [0x180 + 5, 0x280 + 5, 0x700 + 5, 0x080 + 5, 0x180 + 6, 0x180 + 7]
+    # not the frames that go to the drives (NMT, their RPDOs and SDO requests): a sender of those
+    # commands the drives directly, which no driver can tell from the wire
+    to_drives = {0x000} | {base + n for base in (0x200, 0x600) for n in (5, 6, 7)}
     unknown = [c for c in range(0x001, 0x800) if c not in {0x080, 0x185, 0x186, 0x187, 0x285, 0x286, 0x287, 0x705,
-                                                          0x706, 0x707, 0x085, 0x086, 0x087, 0x000}]
+                                                          0x706, 0x707, 0x085, 0x086, 0x087} | to_drives]
     for i in range(n):
         kind = i % 4
         if kind == 0:
@@ -374,3 +377,36 @@ def test_can_rules_of_the_whole_file(change, key, message):
     with pytest.raises(W.ConfigError) as info:
         W.parse(data, "run.toml", base_dir=CONFIGS)
     assert any(e.path == key and message in e.message for e in info.value.errors), str(info.value)
+
+
+def test_a_faulted_driver_sends_only_quick_stop_and_its_frozen_targets_whatever_it_is_commanded(rig):
+    """Behind the bridge's own hold: once latched, the driver itself ignores new setpoints."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    rig.net.drive("left-a", 2).inject("emcy", 0x4310, 0x09)
+    t = 1.0 + rig.k * rig.dt
+    snap = dev.read(t)
+    assert snap.state is OperatingState.FAULT and "EMCY 0x4310 temperature" in dev.status.message
+    frozen = list(dev.targets)
+    for i in range(5):
+        dev.write(t, SlaveCommand(snap.position + 0.01 * (i + 1), np.zeros(7)))
+        assert dev.targets == frozen and all(ax.controlword == P.CW_QUICK_STOP for ax in dev.axes)
+
+
+def test_recovery_enables_each_drive_at_where_it_is_now_not_at_its_old_target(rig):
+    """An arm pushed by hand while in FAULT: the walk sends target = actual at every step, so
+    OPERATION ENABLED starts where the joint is (no jump back to the old target)."""
+    _following(rig)
+    d = rig.net.drive("left-b", 7)          # the forceps roll: turning it leaves the shaft in place
+    d.inject("emcy", 0x5000, 0x01)
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    old_target = rig.system.slaves[0].targets[6]
+    for _ in range(40):                  # turned by hand at 5 rad/s: 0.38 rad from the frozen target
+        d.q += 500.0
+        d.ref = d.q
+        rig.cycle()
+    n_before = len(d.targets)
+    rig.b.enable()
+    rig.until(lambda: rig.b.state in (TeleopState.ALIGNING, TeleopState.FOLLOWING), 2000, "re-enabled")
+    first = d.targets[n_before]
+    assert abs(first - d.position()) < 50 < abs(first - old_target)
