@@ -141,7 +141,7 @@ BAD = [
     ("unknown-kind", "dvrk-priority", _set("constraints[1].kind", "torus"), "constraints[1]",
      "expected kind one of"),
     ("unknown-driver", "dvrk-priority", _set("robots[0].device.driver", "ethercat"), "robots[0].device",
-     "expected driver one of 'crtk_zenoh', 'mock', 'sim'"),
+     "expected driver one of 'can402', 'crtk_zenoh', 'mock', 'sim'"),
     ("unknown-script", "dvrk-priority", _set("masters[0].operator.script", "dance"), "masters[0].operator",
      "expected script one of"),
     ("eta-period", "dvrk-priority", _set("controller.eta", 600.0), "controller.eta",
