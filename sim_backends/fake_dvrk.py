@@ -531,6 +531,10 @@ class FakeArm(_Device):
         if self.settings.jaw:
             self._jaw()
         self.crtk.tick(now)
+        if self.crtk.is_busy:
+            # homing: the arm moves on its own and takes no servo_jp, so the watchdog waits (it
+            # starts again with the first servo_jp taken after homing)
+            self._armed = False
         if self.crtk.enabled and self._armed and now - self._last_servo > self.watchdog_s:
             self.enter_fault(f"watchdog: no servo_jp for {1e3 * (now - self._last_servo):.1f} ms "
                              f"(limit {1e3 * self.watchdog_s:.0f} ms)", now)

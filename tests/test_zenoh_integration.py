@@ -8,6 +8,7 @@ use a 5 ms bridge period, watchdog timeouts of 50 ms (the schema's cap) and a 10
 heartbeat in the fake (the dVRK's is 30 ms; `--heartbeat-ms`), and the tolerances are looser than
 in simulated time (stated at each assertion)."""
 import json
+import re
 import os
 import pathlib
 import subprocess
@@ -188,7 +189,9 @@ def test_a_dvrk_console_at_its_default_ros_period_is_refused_with_the_rate(tmp_p
         loop.run(3.0, lambda b: any(e.code == "device_too_slow" for e in b.events))
         slow = [e for e in loop.b.events if e.code == "device_too_slow"]
         assert slow, [e.message for e in loop.b.events]
-        assert "arrives every 10.0 ms (100 Hz)" in slow[0].message and "-p 0.001" in slow[0].message
+        m = re.search(r"/measured_(js|cp) arrives every ([0-9.]+) ms \(([0-9]+) Hz\)", slow[0].message)
+        assert m and 9.5 <= float(m.group(2)) <= 11.0, slow[0].message      # the fake's 10 ms, as measured
+        assert "needs one at least every 7.5 ms (133 Hz)" in slow[0].message and "-p 0.001" in slow[0].message
         assert loop.b.state is not TeleopState.FOLLOWING
     finally:
         if loop is not None:
