@@ -1,0 +1,186 @@
+"""``teleop-bridge bench zenoh`` and ``bench loop --driver crtk_zenoh``: the bridge's loop doing its
+zenoh I/O against the fake dVRK (``teleop-bridge sim-dvrk``) in another process, on loopback.
+
+End to end: the fake stamps each MTM ``measured_cp`` with its clock (``time.time()``) when it
+publishes it; the bridge (``latency_probe = true``) names, in each PSM ``servo_jp``, the stamp of
+the master sample that setpoint follows; the fake takes the difference when the setpoint arrives.
+Both ends are one clock (one machine). A servo_jp arrival is when the fake's loop polled it, so a
+figure includes up to one fake period (1 ms) of polling delay. ``lost``: master samples published
+while following, between the first and the last one a setpoint named, that no setpoint named.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+START_TIMEOUT_S = 60.0
+# The bench measures latency, not the watchdogs: on a shared 2-core VM the fake's Python servo
+# models do not hold 1 kHz next to the bridge (its streams arrived every 5-6 ms in trials), which
+# a 3 ms watchdog refuses; the bench's workcell uses the schema's largest timeouts instead.
+WATCHDOG_S = 0.05
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _workcell_text(port: int, period_s: float) -> str:
+    text = (REPO / "deploy" / "configs" / "dvrk-zenoh.toml").read_text()
+    T = period_s
+    for old, new in (('connect = ["tcp/127.0.0.1:7447"]', f'connect = ["tcp/127.0.0.1:{port}"]'),
+                     ("period_s = 0.001                # 1 kHz", f"period_s = {T}"),
+                     ("master_timeout_s = 0.003", f"master_timeout_s = {WATCHDOG_S}"),
+                     ("slave_timeout_s = 0.003", f"slave_timeout_s = {WATCHDOG_S}"),
+                     ("overrun_fault_count = 10", "overrun_fault_count = 100"),
+                     ('namespace = "PSM2" }', 'namespace = "PSM2", latency_probe = true }'),
+                     ('namespace = "PSM1" }', 'namespace = "PSM1", latency_probe = true }')):
+        if old not in text:
+            raise RuntimeError(f"deploy/configs/dvrk-zenoh.toml changed: {old!r} not found")
+        text = text.replace(old, new)
+    return text
+
+
+class _Fake:
+    def __init__(self, cfg: pathlib.Path, port: int, workdir: pathlib.Path, seconds: float):
+        self.stats_path = workdir / "fake-stats.json"
+        self.err_path = workdir / "fake-stderr.txt"
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]))
+        with self.err_path.open("w") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "bridge.cli", "sim-dvrk", "--config", str(cfg), "--listen",
+                 f"tcp/127.0.0.1:{port}", "--stats", str(self.stats_path), "--duration", str(seconds + 120)],
+                stdout=subprocess.DEVNULL, stderr=err, cwd=workdir, env=env)
+        t_end = time.monotonic() + START_TIMEOUT_S
+        while "sim-dvrk: serving " not in self.err_path.read_text():
+            if self.proc.poll() is not None or time.monotonic() > t_end:
+                self.stop()
+                raise RuntimeError(f"sim-dvrk did not start:\n{self.err_path.read_text()[-2000:]}")
+            time.sleep(0.01)
+
+    def stop(self) -> dict:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return json.loads(self.stats_path.read_text()) if self.stats_path.exists() else {}
+
+
+def _run_bridge(cfg: pathlib.Path, seconds: float, realtime: bool):
+    from . import assemble as A
+    from . import workcell as W
+    from .clock import RealClock
+    from .realtime import RealtimeSettings, fifo_permitted
+    from .runtime import LoopConfig, Runner
+    from .teleop import Bridge
+
+    wc = W.load(cfg)
+    clock = RealClock()
+    system = A.build(wc, clock=clock)
+    bridge = Bridge(system.scene, system.slaves, system.masters, system.pairs, system.params)
+    rt = RealtimeSettings.recommended() if realtime and fifo_permitted() else RealtimeSettings(freeze_gc=True)
+    runner = Runner(bridge, LoopConfig(period_s=wc.loop.period_s, overrun_fault_count=1_000_000, realtime=rt,
+                                       simulated=False), clock)
+    stats = runner.run(seconds)
+    return bridge, runner, stats
+
+
+def _loop_figures(bridge, runner, stats) -> dict:
+    s = stats.summary()
+    cycles = s["cycles"]
+    following = [e.t for e in bridge.events if e.code == "following"]
+    return {"cycles": cycles, "overruns": s["overruns"], "skipped_slots": s["skipped_slots"],
+            "overrun_pct": round(100.0 * s["overruns"] / max(1, cycles), 3), "lateness_us": s["lateness_us"],
+            "phases_us": s["phases_us"], "settings": runner.applied_settings, "final_state": bridge.state.name,
+            "following_after_s": round(following[0] - runner.t_start, 3) if following else None,
+            "faults": [f"{e.source}: {e.message}" for e in bridge.events if e.level == "fault"]}
+
+
+def _end_to_end(fake_stats: dict) -> dict:
+    probe = fake_stats.get("probe", {})
+    arrivals, sources = [], []
+    for entry in probe.get("servo_jp", {}).values():
+        a, src = np.array(entry.get("arrival_s", [])), np.array(entry.get("source_s", []))
+        keep = src > 0.0
+        arrivals.append(a[keep])
+        sources.append(src[keep])
+    a = np.concatenate(arrivals) if arrivals else np.zeros(0)
+    src = np.concatenate(sources) if sources else np.zeros(0)
+    lat = (a - src) * 1e6
+    published = []
+    for entry in probe.get("measured_cp", {}).values():
+        published.append(np.array(entry.get("stamp_s", [])))
+    lost = 0
+    if src.size:
+        named = set(np.round(src, 9).tolist())
+        for stamps in published:
+            st = np.round(stamps, 9)
+            window = st[(st >= src.min()) & (st <= src.max())]
+            lost += int(sum(1 for x in window.tolist() if x not in named))
+    out = {"samples": int(lat.size), "lost": lost,
+           "end_to_end_us": ({"median": round(float(np.median(lat)), 1), "p99": round(float(np.percentile(lat, 99)), 1),
+                              "max": round(float(lat.max()), 1)} if lat.size else None)}
+    return out
+
+
+def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False) -> dict:
+    """The end-to-end latency master sample -> PSM servo_jp through the bridge (see the module
+    docstring), over ``seconds`` of the dvrk-zenoh workcell against the fake dVRK, and the CDR
+    codec's microseconds per message type. ``realtime``: the bridge's loop with SCHED_FIFO (off by
+    default: pinned at FIFO priority it starves the fake on a 2-core machine)."""
+    from drivers.crtk_zenoh.bench import codec_benchmark
+
+    codec = codec_benchmark(1.0)
+    with tempfile.TemporaryDirectory(prefix="bench-zenoh-") as tmp:
+        work = pathlib.Path(tmp)
+        port = _free_port()
+        cfg = work / "dvrk-zenoh-bench.toml"
+        cfg.write_text(_workcell_text(port, period_s))
+        fake = _Fake(cfg, port, work, seconds)
+        try:
+            bridge, runner, stats = _run_bridge(cfg, seconds, realtime)
+        finally:
+            fake_stats = fake.stop()
+    out = {"seconds": seconds, "period_s": period_s, **_end_to_end(fake_stats),
+           "codec_us": codec, "bridge_loop": _loop_figures(bridge, runner, stats),
+           "fake_loop": fake_stats.get("loop")}
+    return out
+
+
+def loop_crtk_zenoh(seconds: float = 10.0, period_s: float = 0.001) -> dict:
+    """``bench loop --driver crtk_zenoh``: the loop figures of the dvrk-zenoh workcell doing its zenoh
+    I/O (2 PSMs, 2 MTMs and the console) against the fake dVRK, next to the mock-driver loop run in
+    the same session (``bench.loop``)."""
+    from . import bench
+
+    mock = bench.loop(seconds=seconds, period_s=period_s)
+    with tempfile.TemporaryDirectory(prefix="bench-loop-zenoh-") as tmp:
+        work = pathlib.Path(tmp)
+        port = _free_port()
+        cfg = work / "dvrk-zenoh-bench.toml"
+        cfg.write_text(_workcell_text(port, period_s))
+        fake = _Fake(cfg, port, work, seconds)
+        runs = {}
+        try:
+            for label, rt in (("default", False), ("fifo", True)):
+                bridge, runner, stats = _run_bridge(cfg, seconds, rt)
+                runs[label] = _loop_figures(bridge, runner, stats)
+        finally:
+            fake.stop()
+    return {"mock": mock, "crtk_zenoh": runs,
+            "note": "mock: the infant workcell on mock devices (bench loop); crtk_zenoh: the dvrk-zenoh workcell "
+                    "against sim-dvrk in another process, the same machine and session"}
