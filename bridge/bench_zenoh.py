@@ -60,7 +60,8 @@ class _Fake:
         with self.err_path.open("w") as err:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "bridge.cli", "sim-dvrk", "--config", str(cfg), "--listen",
-                 f"tcp/127.0.0.1:{port}", "--stats", str(self.stats_path), "--duration", str(seconds + 120)],
+                 f"tcp/127.0.0.1:{port}", "--stats", str(self.stats_path), "--duration", str(seconds + 120),
+                 "--script-start", "enable"],
                 stdout=subprocess.DEVNULL, stderr=err, cwd=workdir, env=env)
         t_end = time.monotonic() + START_TIMEOUT_S
         while "sim-dvrk: serving " not in self.err_path.read_text():

@@ -403,7 +403,8 @@ def _sim_dvrk(args) -> int:
         wc = W.load(args.config)
         from sim_backends.fake_dvrk import FakeDvrk
 
-        fake = FakeDvrk(wc, rate_hz=args.rate, ros_period_s=args.ros_period, watchdog_s=args.heartbeat_ms * 1e-3)
+        fake = FakeDvrk(wc, rate_hz=args.rate, ros_period_s=args.ros_period, watchdog_s=args.heartbeat_ms * 1e-3,
+                        script_start=args.script_start)
     except W.ConfigError as exc:
         print(_config_errors(exc), file=sys.stderr)
         return EXIT_CONFIG
@@ -503,6 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--heartbeat-ms", type=_heartbeat_arg, default=30.0,
                    help="the arms' servo_jp watchdog in ms (default 30, the dVRK FPGA's; longer only to try "
                         "things on a loaded machine)")
+    f.add_argument("--script-start", choices=["serve", "enable"], default="serve",
+                   help="the operators' script time 0: when serving starts (default), or when each master is "
+                        "first ENABLED (the operator starts when teleoperation does)")
     f.add_argument("--duration", type=_seconds_arg, help="seconds to serve (default: until SIGTERM/SIGINT)")
     f.add_argument("--inject", type=_inject_arg, action="append", default=[], metavar="SPEC",
                    help="fault injection, repeatable: NS:drop:STREAM, NS:freeze, NS:nan, NS:fault, NS:resume, "

@@ -665,6 +665,8 @@ class FakeMaster(_Device):
             self._stream("gripper/measured_js", k.gripper_measured_js)
         self._stream("operating_state", k.operating_state)
         self._inner_enabled = False
+        self.script_from_enable = False          # FakeDvrk(script_start="enable")
+        self._script_started = False
         self._heartbeat = 0
         self._gripper_js = JointStateTemplate(["gripper"], 1)
         self.gravity_compensation: bool | None = None
@@ -691,6 +693,10 @@ class FakeMaster(_Device):
         if want != self._inner_enabled:
             self.sim.request_state("enable" if want else "disable")   # disable: zero force
             self._inner_enabled = want
+        if want and self.script_from_enable and now is not None and not self._script_started:
+            self._script_started = True          # the operator starts when teleoperation does
+            self.operator.t0 = now
+            self.log(f"{self.namespace}: operator script started (first ENABLED)")
 
     def cycle(self, now: float, wall: float, data: bool, periodic: bool) -> None:
         snap = self.sim.read(now)                 # hand + R F / k at the start of the cycle
@@ -886,7 +892,10 @@ class FakeDvrk:
 
     def __init__(self, wc: W.Workcell, rate_hz: float = 1000.0, ros_period_s: float = 0.001,
                  log: Callable[[str], None] = _stderr_log, probe_capacity: int = PROBE_CAPACITY,
-                 watchdog_s: float = WATCHDOG_S):
+                 watchdog_s: float = WATCHDOG_S, script_start: str = "serve"):
+        if script_start not in ("serve", "enable"):
+            raise ValueError(f"script_start must be 'serve' or 'enable', got {script_start!r}")
+        self.script_start = script_start
         if not (math.isfinite(rate_hz) and rate_hz > 0.0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.period_s = 1.0 / rate_hz
@@ -1071,7 +1080,8 @@ class FakeDvrk:
         self.t_start = t0 = clock.now()
         self.wall_start = time.time()
         for m in self.masters:
-            m.operator.t0 = t0
+            m.script_from_enable = self.script_start == "enable"
+            m.operator.t0 = math.inf if m.script_from_enable else t0
         self.log(f"serving {', '.join(d.full_namespace for d in self.devices)} at {self.rate_hz:g} Hz, ROS period "
                  f"{self.ros_period_s * 1e3:g} ms; operator script time 0 = "
                  f"{time.strftime('%Y-%m-%dT%H:%M:%S', time.localtime(self.wall_start))}"

@@ -33,7 +33,7 @@ LOOSE = {"period_s = 0.001                # 1 kHz": "period_s = 0.005",
          "slave_timeout_s = 0.003": "slave_timeout_s = 0.05",
          "overrun_fault_count = 10": "overrun_fault_count = 100",
          "hold_s = 5.0": "hold_s = 3.0"}
-HEARTBEAT = ("--heartbeat-ms", "100")
+HEARTBEAT = ("--heartbeat-ms", "100", "--script-start", "enable")
 
 
 # The real clock without SCHED_FIFO: a FIFO bridge pinned to a CPU starved the fake's threads on
