@@ -64,9 +64,10 @@ def _bridge_run(tmp_path, cfg, duration) -> tuple[int, dict, str]:
 def test_dvrk_priority_end_to_end_through_zenoh(tmp_path, beta):
     """sim-dvrk and `teleop-bridge run` as two processes on the real clock: the bridge follows to
     the end, the left shaft pushes on the right one, the tracking error splits by beta and the
-    fixtures hold. Tolerances (against the simulated scenario's 0.15 and 0.05 mm): the split within
-    0.25 and the shaft-shaft distance within 0.2 mm of d_safe from the encoders, for the transport
-    delay, the servo lag at 200 Hz and the fake's overruns on a loaded VM."""
+    fixtures hold. Tolerances: the split within 0.15 as in simulated time; the fixtures within
+    0.1 mm of d_safe from the encoders (0.05 mm in simulated time), for the transport delay and the
+    fake's overruns on a loaded VM. Measured here: split 0.501 (beta 0.5) and 0.789 (beta 0.2),
+    shaft-shaft 8.98 mm, board 2.003 mm."""
     port = _free_port()
     cfg = _workcell(tmp_path, port, {"beta = 0.5 ": f"beta = {beta} "})
     fake = _fake(tmp_path, cfg, port, *HEARTBEAT, "--duration", "60")
@@ -79,10 +80,10 @@ def test_dvrk_priority_end_to_end_through_zenoh(tmp_path, beta):
     left = s["robots"]["left"]["tracking_error_mm"]["final"]
     right = s["robots"]["right"]["tracking_error_mm"]["final"]
     assert left + right > 5.0                              # the push needed added tracking error
-    assert abs(left / (left + right) - (1.0 - beta)) <= 0.25, (left, right)
-    shaft = s["constraints"]["shaft_shaft"]
-    assert shaft["max_violation_mm"] <= 0.2 and shaft["min_distance_mm"] < 9.0 + 0.5, shaft
-    assert s["constraints"]["board"]["max_violation_mm"] <= 0.2
+    assert abs(left / (left + right) - (1.0 - beta)) <= 0.15, (left, right)
+    shaft, board = s["constraints"]["shaft_shaft"], s["constraints"]["board"]
+    assert shaft["max_violation_mm"] <= 0.1 and shaft["min_distance_mm"] < 9.0 + 0.5, shaft      # pushed
+    assert board["max_violation_mm"] <= 0.1 and board["min_distance_mm"] < 2.0 + 0.5, board      # pressed
 
 
 class _Loop:
