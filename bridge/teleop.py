@@ -133,6 +133,7 @@ class Bridge:
         self._enable_t0 = 0.0
         self._slow_reported: set[str] = set()
         self._source_stamps = [0.0] * len(slaves)
+        self._jaws = [math.nan] * len(slaves)
         self.qp_failures = 0
         self.qp_failures_total = 0
         self.last_result = None
@@ -515,13 +516,18 @@ class Bridge:
 
     def _write(self) -> None:
         now, hb = self.now, self.heartbeat
-        src = self._source_stamps
-        for pr in self.pairs:   # which master sample each slave's setpoint follows (latency probes)
-            src[pr.robot] = pr.snap.source_stamp if pr.state is TeleopState.FOLLOWING and pr.snap else 0.0
+        src, jaw = self._source_stamps, self._jaws
+        for pr in self.pairs:
+            # which master sample each slave's setpoint follows (latency probes), and the jaw from
+            # the master's gripper: only while following (a held pair's jaw is not commanded)
+            following = pr.state is TeleopState.FOLLOWING and pr.snap is not None
+            src[pr.robot] = pr.snap.source_stamp if following else 0.0
+            g = pr.snap.gripper if following else math.nan
+            jaw[pr.robot] = g if math.isfinite(g) else math.nan
         for i, dev in enumerate(self.slaves):
             if not self.cmd_valid[i] or self.state is TeleopState.DISABLED:
                 continue
-            if not dev.write(now, SlaveCommand(self.q_cmd[i].copy(), self.qdot[i].copy(), hb, src[i])):
+            if not dev.write(now, SlaveCommand(self.q_cmd[i].copy(), self.qdot[i].copy(), hb, src[i], jaw[i])):
                 # the slave no longer gets setpoints: nothing else is safe
                 self.fault(dev.name, Code.SLAVE_WRITE_FAILED, f"setpoint not sent: {dev.io_error}")
         for pr in self.pairs:

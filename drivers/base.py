@@ -93,6 +93,8 @@ class SlaveCommand:
     velocity: np.ndarray         # (n,) rad/s or m/s
     heartbeat: int = 0           # bridge cycle counter; a device stops if it stops changing
     source_stamp: float = 0.0    # the paired master sample's source_stamp while following (else 0)
+    jaw: float = math.nan        # rad: the tool jaw, from the paired master's gripper while following
+                                 # (NaN: no jaw command; a driver without a jaw ignores it)
 
 
 @dataclass(slots=True)

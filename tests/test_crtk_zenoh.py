@@ -358,3 +358,40 @@ def test_with_synchronised_clocks_a_sample_is_as_old_as_its_ros_stamp():
         assert snap.stamp > 20.9                         # in the future: the bridge's watchdog rejects it
     finally:
         r.close()
+
+
+def test_the_jaw_follows_the_masters_gripper_only_while_following(rig):
+    """jaw = true: jaw/servo_jp carries the command's jaw (the bridge puts the paired master's
+    gripper there while following, NaN otherwise, and then nothing is sent)."""
+    psm = next(d for d in rig.system.slaves if d.settings.namespace == "PSM1")
+    psm.settings = psm.settings.model_copy(update={"jaw": True})
+    psm.shutdown()
+    assert psm.configure().ok
+    rig.listen("PSM1/jaw/servo_jp")
+    time.sleep(0.2)
+    assert psm.write(1.0, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 0.3))
+    (payload,) = _wait(lambda: rig.received("PSM1/jaw/servo_jp"), "jaw/servo_jp")
+    assert TS.deserialize_cdr(payload, "sensor_msgs/msg/JointState").position.tolist() == [0.3]
+    assert psm.write(1.001, SlaveCommand(np.zeros(6), np.zeros(6), 2))          # jaw NaN: none sent
+    time.sleep(0.1)
+    assert rig.received("PSM1/jaw/servo_jp") == []
+
+
+def test_the_bridge_passes_the_gripper_as_jaw_only_while_following():
+    import math as _m
+
+    from test_bridge import make
+
+    b, runner, slaves, masters = make(events=[[(0.0, "operator_present", True), (0.0, "gripper", 0.4)],
+                                              [(0.0, "operator_present", True)]], duration=0.5)
+    jaws = {0: [], 1: []}
+    for i, s in enumerate(slaves):
+        orig = s.on_write
+        s.on_write = lambda now, cmd, i=i, orig=orig: (jaws[i].append((b.state, b.pairs[i].state, cmd.jaw)),
+                                                      orig(now, cmd))
+    runner.run(0.5)
+    following = [j for st, ps, j in jaws[0] if ps is TeleopState.FOLLOWING]
+    held = [j for st, ps, j in jaws[0] if ps is not TeleopState.FOLLOWING]
+    assert following and all(j == 0.4 for j in following)
+    assert held and all(_m.isnan(j) for j in held)
+    assert all(j == 0.0 or _m.isnan(j) for _, _, j in jaws[1])     # its master's gripper is 0 rad

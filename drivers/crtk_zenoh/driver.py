@@ -300,6 +300,7 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         self._servo = self._publisher(k.servo_jp, servo=True)
         self._state_pub = self._publisher(k.state_command, servo=False)
         self._hold = self._publisher(k.hold, servo=False)
+        self._jaw = self._publisher(k.jaw_servo_jp, servo=True) if self.settings.jaw else None
         self._watch_liveliness()
 
     def on_read(self, now: float) -> SlaveSnapshot:
@@ -349,6 +350,8 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
             header.frame_id = f"src {command.source_stamp:.9f}"
         self._servo.put(cdr.JointState(header, [], pos, vel).encode())
         self.commands_sent += 1
+        if self._jaw is not None and math.isfinite(command.jaw):
+            self._jaw.put(cdr.JointState(header, [], np.array([command.jaw]), np.zeros(0)).encode())
 
     def on_request_state(self, command: str) -> None:
         if command == "enable":

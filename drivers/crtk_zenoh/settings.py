@@ -53,7 +53,8 @@ class ZenohSection(Strict):
 class CrtkSlaveSettings(DriverSettings):
     """``driver = "crtk_zenoh"``: a CRTK arm (a dVRK PSM) over zenoh. Reads ``measured_js``,
     ``setpoint_js``, ``operating_state``; sends ``servo_jp`` (position, and velocity as
-    feed-forward), ``state_command``, ``hold``. ``placement`` in the workcell is used only by
+    feed-forward), ``state_command``, ``hold``, and with ``jaw = true`` ``jaw/servo_jp``: the
+    paired master's gripper angle (rad, as it comes) while following. ``placement`` in the workcell is used only by
     ``teleop-bridge sim-dvrk`` (the fake dVRK's initial joints)."""
 
     period_range_s: ClassVar[tuple[float, float]] = CRTK_PERIOD_RANGE_S
