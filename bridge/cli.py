@@ -343,6 +343,15 @@ def workcell_table(wc, source) -> str:
     for r in wc.robots:
         if r.name not in listed:
             lines.append(f"{r.name + '/joint_limits':<24}{'joint_limits':<14}{r.name:<16}{'-':>10}")
+    from .workcell import can_bus_loads
+
+    loads = can_bus_loads(wc)
+    if loads:
+        lines.append("")
+        lines.append(f"{'CAN bus':<14}{'axes':>6}{'kbit/s':>10}{'load':>9}  (at {1.0 / wc.loop.period_s:g} Hz, "
+                     "worst-case bit stuffing; at most 80 %)")
+        for b in loads:
+            lines.append(f"{b.bus:<14}{b.axes:>6}{b.bits_per_s / 1e3:>10.0f}{b.load * 100:>8.1f}%")
     return "\n".join(lines)
 
 

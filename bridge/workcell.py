@@ -1037,6 +1037,19 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
                 + load.advice(T), f"{load.load * 100:.1f} %")
 
 
+def can_bus_loads(wc: Workcell) -> list:
+    """Each ``[[can.buses]]`` bus's cyclic load (``drivers.can402.settings.BusLoad``) at the loop
+    period, for a valid workcell (``check-config`` prints them)."""
+    if wc.can is None:
+        return []
+    on_bus: dict[str, list] = {b.name: [] for b in wc.can.buses}
+    for r in wc.robots:
+        if r.device.driver == "can402":
+            for a in r.device.axes:
+                on_bus.setdefault(a.bus, []).append((a, r.device.velocity_pdo))
+    return [can402.bus_load(b.name, b.bitrate, wc.loop.period_s, on_bus[b.name]) for b in wc.can.buses]
+
+
 # ----------------------------------------------------------------------------- shipped files
 CONFIGS_DIR = pathlib.Path(__file__).resolve().parent.parent / "deploy" / "configs"
 

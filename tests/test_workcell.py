@@ -47,6 +47,8 @@ def test_shipped_files_load_and_check_config_prints_the_workcell(path, capsys):
     for f in wc.constraints:
         if f.kind != "joint_limits":
             assert f.name in out and f"{getattr(f, 'd_safe', getattr(f, 'radius', 0)) * 1e3:.3f}" in out
+    for load in W.can_bus_loads(wc):     # CAN workcells: each bus's load, under the 80 % rule
+        assert f"{load.bus:<14}{load.axes:>6}" in out and f"{load.load * 100:.1f}%" in out and load.load <= 0.8
 
 
 def test_the_scenario_names_come_from_the_shipped_files():
