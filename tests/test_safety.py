@@ -3,6 +3,8 @@ stale-but-fresh data, events that flood, and messages that say what happened.
 
 Each test runs the bridge on mock devices in simulated time (see tests/test_bridge.py: `make`).
 """
+import math
+
 import numpy as np
 import pytest
 
@@ -290,3 +292,314 @@ def test_event_log_is_bounded_and_never_coalesces_faults():
     for k in range(5):
         log.emit(k * 0.001, k, Level.FAULT, "bridge", Code.OVERRUN_STORM, "storm")
     assert len(log.events) == 5
+
+
+# --------------------------------------------------------------------------- Bridge._check, cycle by cycle
+# Short runs stepped by hand (tens of cycles each), so that every event of the device checks can
+# be compared with what happened, cycle for cycle: the watchdogs in DISABLED after a disable
+# request, each kind of master dropout and its end, and the ENABLING hand-over.
+from bridge.clock import SimClock  # noqa: E402
+from drivers.base import MasterSnapshot, OperatingState  # noqa: E402
+
+
+class _Stepper:
+    """The bridge's loop by hand in simulated time: ``step(n)`` runs n whole cycles; ``times`` are
+    the cycle times so far."""
+
+    def __init__(self, b, runner, enable=True):
+        self.b, self.clock, self.k, self.times = b, runner.clock, 0, []
+        assert b.startup()
+        if enable:
+            b.enable()
+
+    def step(self, n=1):
+        for _ in range(n):
+            self.clock.sleep_until(self.clock.now() + DT)
+            self.times.append(self.clock.now())
+            self.b.step(self.k, self.clock.now())
+            self.k += 1
+
+    def until(self, cond, limit=200):
+        for _ in range(limit):
+            if cond():
+                return
+            self.step()
+        raise AssertionError("condition not reached")
+
+
+def _following(b):
+    return all(pr.state is TeleopState.FOLLOWING for pr in b.pairs)
+
+
+def _quick_bridge(t0=1.0):
+    b, runner, slaves, masters = make(clock=SimClock(t0), duration=1.0)
+    b.log.coalesce_s = 0.0  # keep every event (episodes here are milliseconds apart)
+    return b, runner, slaves, masters
+
+
+def test_disable_by_request_holds_everything_and_keeps_the_watchdogs_quiet():
+    """A disable request while following: one `disabled` event, every pair DISABLED, slaves held,
+    masters at zero force. The devices then report DISABLED (they were asked to), and a master
+    even goes silent: in DISABLED that is no fault and no warning (nothing is running), but each
+    master's freshness is still judged every cycle (why it is unusable). Enabling again follows."""
+    b, runner, slaves, masters = _quick_bridge()
+    s = _Stepper(b, runner)
+    s.until(lambda: _following(b))
+    s.step(5)
+    n0 = len(b.events)
+    b.disable()
+    s.step(1)
+    ev = b.events[n0:]
+    assert [(e.level, e.source, e.code, e.message) for e in ev] == [
+        (Level.INFO, "bridge", Code.DISABLED, "teleoperation disabled by request")]
+    assert b.state is TeleopState.DISABLED and all(pr.state is TeleopState.DISABLED for pr in b.pairs)
+    assert all(not qd.any() for qd in b.qdot) and all(not pr.force.any() for pr in b.pairs)
+    masters[0].inject("stop", at=runner.clock.now() + DT / 2)
+    s.step(20)
+    assert b.events[n0 + 1:] == [], [e.as_dict() for e in b.events[n0 + 1:]]
+    assert b.fault_reason is None and b.state is TeleopState.DISABLED
+    assert all(sl.read(runner.clock.now()).state is OperatingState.DISABLED for sl in slaves)
+    # master 0: its last sample is 20 cycles old; master 1 is fresh but disabled
+    assert b.pairs[0].fresh is False and b.pairs[0].why_unusable.startswith("stale (")
+    assert b.pairs[1].fresh is False and b.pairs[1].why_unusable == OperatingState.DISABLED.value
+    masters[0].clear()
+    b.enable()
+    s.until(lambda: _following(b))
+    assert b.fault_reason is None
+
+
+def _wrap_master(m, fn):
+    real = m.on_read
+    m.on_read = lambda now: fn(real(now), now)
+
+
+def test_every_master_dropout_is_reported_once_with_what_it_was_and_its_end():
+    """One master drops out in six ways in turn, each followed by good data: silent (its last
+    sample repeated), a read that raises, samples with no valid stamp, the master disabled, samples
+    stamped in the future, samples stamped 60 ms late. Each is one warning naming the master, the
+    pair and what was wrong (the age from the stamps: 3.0 ms and 60.0 ms; "inf" when there is no
+    stamp), then one `master_fresh` when good data is back; the pair holds meanwhile and follows
+    again. The clock starts at 0.01 s, so stamps below 1 s are handled like any other."""
+    b, runner, slaves, masters = _quick_bridge(t0=0.01)
+    m, pair = masters[0], b.pairs[0]
+    mode = {"kind": None}
+    state = {"last": None}
+
+    def read(snap, now):
+        kind = mode["kind"]
+        if kind == "late":
+            snap.stamp = now - 0.06
+        elif kind == "raise":
+            raise RuntimeError("usb")
+        elif kind == "no_stamp":
+            snap = MasterSnapshot(0.0, np.full(3, np.nan), np.full(4, np.nan), seq=snap.seq)
+        elif kind == "future":
+            snap.stamp = now + 0.01
+        return snap
+
+    _wrap_master(m, read)
+    s = _Stepper(b, runner)
+    s.until(lambda: _following(b))
+    expected = []
+    for kind in ("stop", "raise", "no_stamp", "disable", "future", "late"):
+        s.step(3 if kind != "late" else max(3, int((0.07 - s.times[-1]) / DT)))
+        t_good = s.times[-1]           # the last good sample's stamp
+        if kind == "stop":
+            m.inject("stop", at=t_good + DT / 2)
+        elif kind == "disable":
+            m.request_state("disable")
+        else:
+            mode["kind"] = kind
+        n0 = len(b.events)
+        s.step(6)
+        assert pair.state is not TeleopState.FOLLOWING and not pair.force.any()
+        mine = [e for e in b.events[n0:] if e.source == m.name and e.code is not Code.DRIVER_EXCEPTION]
+        assert len(mine) == 1, [e.as_dict() for e in b.events[n0:]]
+        e = mine[0]
+        if kind == "stop":
+            age = (e.t - t_good) * 1e3
+            assert abs(age - 3.0) < 1e-6
+            expected.append((Code.MASTER_STALE, f"master data {age:.1f} ms old: pair0 holds, force zero, "
+                                                 "re-align to follow"))
+        elif kind == "late":
+            expected.append((Code.MASTER_STALE, "master data 60.0 ms old: pair0 holds, force zero, re-align to follow"))
+        elif kind in ("raise", "no_stamp"):
+            expected.append((Code.MASTER_STALE, "master data inf ms old: pair0 holds, force zero, re-align to follow"))
+        elif kind == "disable":
+            expected.append((Code.MASTER_NOT_ENABLED, "master is DISABLED: pair0 holds, force zero, re-align to follow"))
+        else:
+            expected.append((Code.MASTER_STAMP_FUTURE, "master sample rejected: stamp 10.0 ms in the future; "
+                                                       "pair0 holds, force zero"))
+        assert (e.level, e.code, e.message) == (Level.WARNING, *expected[-1]), e.as_dict()
+        mode["kind"] = None
+        m.clear()
+        if kind == "disable":
+            m.request_state("enable")
+        n1 = len(b.events)
+        s.until(lambda: pair.fresh)
+        s.step(1)
+        back = [e for e in b.events[n1:] if e.source == m.name]
+        assert [(e.level, e.code, e.message) for e in back] == [(Level.INFO, Code.MASTER_FRESH, "master data fresh again")]
+        s.until(lambda: _following(b))
+    assert b.fault_reason is None and b.pairs[1].state is TeleopState.FOLLOWING
+
+
+def _restamped(dev, stepper, at_cycle):
+    """From cycle ``at_cycle`` on, ``dev``'s driver re-stamps its last sample (same seq, same values,
+    a fresh stamp): a hung device behind a driver that keeps stamping. Returns the held sample."""
+    held = {}
+
+    def read(snap, now):
+        if stepper.k >= at_cycle:
+            old = held.setdefault("snap", snap)
+            snap.position, snap.seq = old.position.copy(), old.seq
+            if hasattr(snap, "velocity"):
+                snap.velocity = old.velocity.copy()
+        return snap
+
+    _wrap_master(dev, read)
+    return held
+
+
+@pytest.mark.parametrize("case", ["slave_fault", "slave_nan", "slave_restamped", "master_fault", "master_nan"])
+def test_a_device_fault_while_following_is_one_fault_event_naming_the_device(case):
+    """While following, each slave watchdog and each master fault rule ends in FAULT with exactly
+    one event, at fault level, from that device, with its code and a message that says what the
+    device did (its own status message for a FAULT it reports; the re-stamped seq and how long no
+    new sample came, from the cycle times)."""
+    b, runner, slaves, masters = _quick_bridge()
+    s = _Stepper(b, runner)
+    s.until(lambda: _following(b))
+    s.step(3)
+    dev = {"slave_fault": slaves[1], "slave_nan": slaves[0], "slave_restamped": slaves[0],
+           "master_fault": masters[1], "master_nan": masters[0]}[case]
+    at = runner.clock.now() + DT / 2  # the next read
+    if case == "slave_restamped":
+        held = _restamped(dev, s, s.k)
+        arrival = s.times[-1] + DT    # the held sample arrives in the next cycle, then only re-stamps
+    else:
+        dev.inject(case.split("_")[1], at=at)
+    n0 = len(b.events)
+    s.step(6)
+    ev = b.events[n0:]
+    assert len(ev) == 1, [e.as_dict() for e in ev]
+    e = ev[0]
+    assert (e.level, e.source) == (Level.FAULT, dev.name)
+    if case == "slave_fault":
+        assert (e.code, e.message) == (Code.SLAVE_FAULT, f"slave reports FAULT ({dev.status.message})")
+        assert "injected fault" in dev.status.message
+    elif case == "slave_nan":
+        assert (e.code, e.message) == (Code.SLAVE_NON_FINITE, "non-finite joint state")
+    elif case == "slave_restamped":
+        age_ms = (e.t - arrival) * 1e3
+        assert 2.5 < age_ms <= 3.0 + 1e-9
+        assert (e.code, e.message) == (Code.SLAVE_STALE, f"no new sample for {age_ms:.1f} ms (seq {held['snap'].seq} "
+                                                         "re-stamped; limit 3.0 ms)")
+    elif case == "master_fault":
+        assert (e.code, e.message) == (Code.MASTER_FAULT, f"master reports FAULT ({dev.status.message})")
+        assert "injected fault" in dev.status.message
+    else:
+        assert (e.code, e.message) == (Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion")
+    assert b.state is TeleopState.FAULT and b.fault_reason == f"{dev.name}: {e.message}"
+
+
+def test_a_restamped_hung_master_is_stale_by_arrival():
+    """A master whose driver re-stamps a hung sample is stale once no new seq has arrived for the
+    timeout (the stamps alone look fresh): one master_stale warning, its pair holds."""
+    b, runner, slaves, masters = _quick_bridge()
+    s = _Stepper(b, runner)
+    s.until(lambda: _following(b))
+    s.step(3)
+    _restamped(masters[0], s, s.k)
+    n0 = len(b.events)
+    s.step(6)
+    ev = [e for e in b.events[n0:] if e.level is not Level.INFO]
+    assert [(e.level, e.source, e.code) for e in ev] == [(Level.WARNING, masters[0].name, Code.MASTER_STALE)]
+    assert b.pairs[0].why_unusable.startswith("stale (") and b.pairs[0].state is not TeleopState.FOLLOWING
+    assert b.pairs[1].state is TeleopState.FOLLOWING and b.fault_reason is None
+
+
+def _not_homed_until(slave, t):
+    real = slave.on_read
+
+    def read(now):
+        snap = real(now)
+        if now < t:
+            snap.is_homed = False
+        return snap
+
+    slave.on_read = read
+
+
+def test_enabling_holds_the_ready_slaves_waits_for_every_device_then_aligns():
+    """ENABLING with slave 1 silent (no sample yet) for 10 ms, slave 0 not homed for 20 ms and
+    master 1 silent for 30 ms: the bridge waits; a slave is never commanded before its first
+    usable sample, and from then on it is commanded at exactly its measured position each cycle
+    (held where it is, its heartbeat fed); once everything is ready, one
+    `enabled` event, every pair ALIGNING with the desired pose at the held pose (forward
+    kinematics of the measured joints) and a good QP step in that cycle; following starts no
+    earlier than the next cycle."""
+    b, runner, slaves, masters = _quick_bridge()
+    t0 = runner.clock.now()
+    _not_homed_until(slaves[0], t0 + 0.020)
+    slaves[1].inject("stop", at=t0, duration=0.010)
+    masters[1].inject("stop", at=t0, duration=0.030)
+    s = _Stepper(b, runner)
+    s.step(1)
+    n0 = len(b.events)
+    while b.state is TeleopState.ENABLING:
+        assert s.k < 100
+        snaps = [sl.read(runner.clock.now()) for sl in slaves]
+        s.step(1)
+        if b.state is TeleopState.ENABLING:
+            for i, sl in enumerate(slaves):
+                if i == 1 and s.times[-1] < t0 + 0.010:
+                    assert not sl.commands  # no sample yet: nothing to hold it at
+                    continue
+                t_last, cmd = sl.commands[-1]
+                assert t_last == s.times[-1]
+                assert np.array_equal(cmd.position, sl.position) and not cmd.velocity.any()
+    k_on = s.k - 1
+    assert s.times[k_on] >= t0 + 0.030 and s.times[k_on - 1] < t0 + 0.030 + DT
+    ev = b.events[n0:]
+    assert [(e.level, e.source, e.code, e.message, e.cycle) for e in ev] == [
+        (Level.INFO, "bridge", Code.ENABLED, "slaves enabled and homed; aligning", k_on)]
+    assert all(pr.state is TeleopState.ALIGNING for pr in b.pairs)
+    rec = b.recorder
+    assert rec.qp_ok[rec.n - 1]
+    for i, k in enumerate(b.kins):
+        kk = k.clone()
+        kk.update(snaps[i].position)
+        assert np.allclose(b.t_d[i], kk.t, atol=1e-12) and np.allclose(b.r_d[i], kk.r, atol=1e-12)
+    s.until(lambda: _following(b))
+    follow = [e for e in b.events if e.code is Code.FOLLOWING]
+    assert follow and min(e.cycle for e in follow) > k_on
+
+
+def test_enable_timeout_fires_in_the_first_cycle_past_the_limit_and_names_each_waiting_device():
+    """With slave 0 never homed, slave 1's driver re-stamping its first sample (hung: stale by
+    arrival) and master 1 never sending, ENABLING ends in FAULT in the first
+    cycle whose time since the enable request exceeds enable_timeout_s (set here to the exact
+    difference of two cycle times, so the boundary is hit to the last bit and must not fire), with
+    one event from the bridge naming every device that was not ready, and why, in order."""
+    b, runner, slaves, masters = _quick_bridge()
+    t0 = runner.clock.now()
+    times = [t0 + DT]
+    for _ in range(110):
+        times.append(times[-1] + DT)   # the simulated clock's cycle times (checked below)
+    b.params.enable_timeout_s = times[100] - times[0]
+    _not_homed_until(slaves[0], math.inf)
+    masters[1].inject("stop", at=t0)
+    s = _Stepper(b, runner)
+    _restamped(slaves[1], s, 0)
+    s.step(1)
+    s.until(lambda: b.state is not TeleopState.ENABLING, limit=120)
+    assert s.times == times[:len(s.times)]
+    faults = [e for e in b.events if e.level is Level.FAULT]
+    assert len(faults) == 1
+    e = faults[0]
+    assert e.cycle == 101 and b.state is TeleopState.FAULT
+    assert (e.source, e.code, e.message) == (
+        "bridge", Code.ENABLE_TIMEOUT,
+        f"not enabled after {b.params.enable_timeout_s:.1f} s: {slaves[0].name} (not homed), "
+        f"{slaves[1].name} (stale ({(times[101] - times[0]) * 1e3:.1f} ms old)), {masters[1].name} (no data)")

@@ -92,3 +92,107 @@ def test_stale_or_disabled_master_is_unusable_but_not_a_fault():
     assert WD.master_unusable(master(), NOW, LIM) is None
     # a slightly unnormalised quaternion is a rounding error, not garbage
     assert WD.master_unusable(master(orientation=np.array([1.2, 0.0, 0.0, 0.0])), NOW, LIM) is None
+
+
+# --------------------------------------------------------------------------- edges and messages
+# Binary-exact times (multiples of 2**-10 s) put a value exactly on each limit, where the rule
+# must not fire; the messages are the operator's only account of a fault, so each one is checked
+# word for word, with numbers large enough that a wrong unit or scale shows in the printed digits.
+P2 = 2.0 ** -10
+LIM2 = WD.Limits(period_s=P2, slave_timeout_s=3 * P2, master_timeout_s=3 * P2,
+                 track=(np.array([0.5, 0.5, 0.05]),), future_s=2 * P2)
+
+
+def test_fresh_and_in_future_at_their_limits():
+    """Exactly at the freshness limit (timeout less half a period) a sample is still fresh, by
+    stamp and by arrival; a stamp of exactly 0 is never valid, even right after time 0; a stamp
+    exactly future_s ahead is not yet 'in the future'."""
+    limit = 2.5 * P2
+    assert WD.fresh(NOW - limit, NOW, 3 * P2, P2)
+    assert WD.fresh(NOW, NOW, 3 * P2, P2, arrival=NOW - limit)
+    assert not WD.fresh(NOW, NOW, 3 * P2, P2, arrival=NOW - limit - P2)
+    assert not WD.fresh(0.0, P2, 3 * P2, P2)
+    assert not WD.in_future(NOW + 2 * P2, NOW, LIM2)
+    assert WD.in_future(NOW + 3 * P2, NOW, LIM2)
+
+
+def test_quat_ok_rejects_the_norm_limits_and_other_shapes():
+    """Squared norms of exactly 0.25 and 4 are outside the open window; a 3- or 5-vector is no
+    quaternion whatever its norm."""
+    assert WD.quat_ok(np.array([0.5 + 1e-9, 0.0, 0.0, 0.0])) and WD.quat_ok(np.array([2.0 - 1e-9, 0.0, 0.0, 0.0]))
+    assert not WD.quat_ok(np.array([0.5, 0.0, 0.0, 0.0]))
+    assert not WD.quat_ok(np.array([2.0, 0.0, 0.0, 0.0]))
+    assert not WD.quat_ok(np.array([1.0, 0.0, 0.0]))
+    assert not WD.quat_ok(np.array([1.0, 0.0, 0.0, 0.0, 0.0]))
+
+
+SLOW = WD.Limits(period_s=DT, slave_timeout_s=0.1, master_timeout_s=0.1, track=LIM.track, future_s=0.05)
+
+
+@pytest.mark.parametrize("snap, kw, code, message", [
+    (None, {}, Code.SLAVE_NO_DATA, "no valid joint state"),
+    (slave(stamp=NOW + 0.2), {}, Code.SLAVE_STAMP_FUTURE, "joint state stamped 200.0 ms in the future (tolerance 50.0 ms)"),
+    (slave(stamp=NOW - 0.2), {}, Code.SLAVE_STALE, "joint state is 200.0 ms old (limit 100.0 ms)"),
+    (slave(seq=7), {"arrival": NOW - 0.2}, Code.SLAVE_STALE, "no new sample for 200.0 ms (seq 7 re-stamped; limit 100.0 ms)"),
+    (slave(state=OperatingState.FAULT), {}, Code.SLAVE_FAULT, "slave reports FAULT (no detail)"),
+    (slave(state=OperatingState.FAULT), {"detail": "PSM1: encoder"}, Code.SLAVE_FAULT, "slave reports FAULT (PSM1: encoder)"),
+    (slave(velocity=np.zeros(2)), {}, Code.SLAVE_SHAPE, "(3,) joint positions and (2,) velocities, expected (3,)"),
+    (slave(position=np.zeros(4)), {}, Code.SLAVE_SHAPE, "(4,) joint positions and (3,) velocities, expected (3,)"),
+    (slave(position=Q_CMD + [0.0, 0.0, 0.06]), {}, Code.TRACKING_ERROR, "joint 3 is 0.0600 from its setpoint (limit 0.0500)"),
+    (slave(position=Q_CMD + [0.0, -0.7, 0.0]), {}, Code.TRACKING_ERROR, "joint 2 is 0.7000 from its setpoint (limit 0.5000)"),
+])
+def test_each_slave_fault_says_what_happened(snap, kw, code, message):
+    """Each slave rule's fault carries the slave's name, the rule's code and a message with the
+    measured numbers (ages and limits in ms, the 1-based joint that is furthest beyond its own
+    limit, its error and that limit)."""
+    f = WD.slave_fault("PSM1", snap, Q_CMD, SLOW.track[0], NOW, SLOW, **kw)
+    assert (f.source, f.code, f.message) == ("PSM1", code, message)
+
+
+def test_slave_fault_state_message_names_the_state():
+    f = WD.slave_fault("PSM1", slave(state=OperatingState.PAUSED), Q_CMD, LIM.track[0], NOW, LIM)
+    assert f.code is Code.SLAVE_NOT_ENABLED and OperatingState.PAUSED.value in f.message
+
+
+def test_tracking_error_exactly_at_the_limit_is_no_fault():
+    """An error equal to the limit (exact in binary) is within it."""
+    q = np.zeros(3)
+    snap = slave(position=np.array([0.5, -0.5, 0.0]))
+    assert WD.slave_fault("PSM1", snap, q, np.array([0.5, 0.5, 0.05]), NOW, LIM) is None
+
+
+def test_slave_unusable_reasons_word_for_word():
+    """Each reason a slave cannot be held while enabling: a future stamp (in ms), a non-finite
+    velocity alone, the others as in test_slave_unusable_names_the_reason."""
+    assert WD.slave_unusable(slave(stamp=NOW + 0.2), 3, NOW, SLOW) == "stamp 200.0 ms in the future"
+    assert WD.slave_unusable(slave(velocity=np.array([0.0, np.nan, 0.0])), 3, NOW, LIM) == "non-finite joint state"
+
+
+def test_master_rules_word_for_word():
+    """A master with a valid stamp (also one below 1 s) and a NaN pose is a fault; a master that
+    reports FAULT quotes its detail; a finite pose with an invalid quaternion is unusable."""
+    f = WD.master_fault("MTMR", master(stamp=0.5, position=np.array([np.nan, 0.0, 0.0])))
+    assert (f.source, f.code, f.message) == ("MTMR", Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion")
+    assert WD.master_fault("MTMR", master(state=OperatingState.FAULT)).message == "master reports FAULT ()"
+    assert WD.master_fault("MTMR", master(state=OperatingState.FAULT), "MTMR: cable").message == \
+        "master reports FAULT (MTMR: cable)"
+    assert WD.master_unusable(master(orientation=np.zeros(4)), NOW, LIM) == "non-finite pose or invalid quaternion"
+    assert WD.master_unusable(master(position=np.array([0.0, np.inf, 0.0])), NOW, LIM) == \
+        "non-finite pose or invalid quaternion"
+
+
+def test_master_jump_is_speed_between_samples():
+    """No previous sample: no jump. The speed is |p - p_prev| over the time between the stamps
+    (at least one period): 1 m in 200 ms (5 m/s) is a jump, reported in mm, ms and m/s; exactly the
+    limit (binary-exact 2 m/s) is not, a hair more is; the same position again is not; 3 cm in
+    10 ms (3 m/s) is, 3 cm in 20 ms (1.5 m/s) is not."""
+    LJ = WD.Limits(period_s=P2, slave_timeout_s=3 * P2, master_timeout_s=3 * P2, track=LIM.track, master_speed_m_s=2.0)
+    p = np.array([0.1, 0.0, 0.0])
+    assert WD.master_jump(None, NOW - 0.01, master(position=p + 1.0), LJ) is None
+    assert WD.master_jump(p, NOW - 0.2, master(position=p + [1.0, 0.0, 0.0]), LJ) == \
+        "master moved 1000.0 mm in 200.0 ms (5.00 m/s, limit 2 m/s)"
+    assert WD.master_jump(p, NOW - 2 ** -7, master(position=p + [2 ** -6, 0.0, 0.0]), LJ) is None
+    assert WD.master_jump(p, NOW - 2 ** -7, master(position=p + [2 ** -6 + 1e-9, 0.0, 0.0]), LJ) is not None
+    assert WD.master_jump(p, NOW - 0.01, master(position=p.copy()), LJ) is None
+    assert WD.master_jump(p, NOW - 0.01, master(position=p + [0.03, 0.0, 0.0]), LJ) is not None
+    assert WD.master_jump(p, NOW - 0.02, master(position=p + [0.03, 0.0, 0.0]), LJ) is None
