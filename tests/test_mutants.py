@@ -622,3 +622,119 @@ def test_interior_pair_is_accurate_near_parallel_and_antiparallel(angle, tol, an
         s, t, D = G.segment_branches(np.zeros(3), u1, -0.3, 0.0, p2, u2, -0.3, 0.3)[0]
         assert np.isfinite(D)
         assert abs(s - s_ref) <= tol and abs(t - t_ref) <= tol, (s - s_ref, t - t_ref)
+
+
+def test_certification_and_active_rows_at_their_exact_tolerances():
+    """A bound exceeded by exactly the certification tolerance counts as met (no scaling), one
+    exceeded by a little more does not; a row whose slack is exactly the active tolerance is not
+    active, one with less slack is."""
+    qp = _certify_qp()
+    tol = qp.config.tolerance
+    x = np.zeros(6)
+    x[0] = 1.0 + tol                      # ub + tolerance, the same float the check forms
+    assert qp._certify(x) == 1.0
+    x[0] = 1.0 + 4 * tol
+    assert qp._certify(x) == pytest.approx(1.0 / x[0], rel=1e-15)
+    qp.w = np.array([1e-4, 0.5e-4])
+    assert qp.active(np.zeros(6), tol=1e-4).tolist() == [False, True]
+
+
+# ----------------------------------------------------------------------------- mapping, kinematics, impedance
+def test_capture_says_which_input_is_wrong():
+    """capture refuses each bad input on its own, with the reason: a wrong shape of any one of the
+    four (a 3-vector quaternion would otherwise fail deep in the product), a NaN in any one, a
+    quaternion of norm exactly 1e-9 (the zero-norm threshold is exclusive); nothing is captured."""
+    from controllers.mapping import MotionMapping
+
+    good = [np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])]
+    for i, (bad_shape, nan) in enumerate(((np.zeros(4), np.array([0.0, np.nan, 0.0])),
+                                          (np.zeros(3), np.array([1.0, np.nan, 0.0, 0.0])),
+                                          (np.zeros(2), np.array([np.nan, 0.0, 0.0])),
+                                          (np.zeros(3), np.array([1.0, 0.0, 0.0, np.nan])))):
+        mp = MotionMapping(0.5)
+        args = list(good)
+        args[i] = bad_shape
+        with pytest.raises(ValueError, match=r"^expected positions \(3,\) and quaternions \(4,\)$"):
+            mp.capture(*args)
+        args[i] = nan
+        with pytest.raises(ValueError, match=r"^capture needs finite poses$"):
+            mp.capture(*args)
+        assert not mp.captured
+    for i in (1, 3):
+        mp = MotionMapping(0.5)
+        args = list(good)
+        args[i] = np.array([1e-9, 0.0, 0.0, 0.0])
+        with pytest.raises(ValueError, match=r"^zero-norm quaternion$"):
+            mp.capture(*args)
+        args[i] = np.array([2e-9, 0.0, 0.0, 0.0])
+        mp.capture(*args)
+        assert mp.captured
+
+
+def test_shaft_segment_is_the_segment_the_shaft_constraints_use():
+    """shaft_segment() gives the proximal and distal ends of the segment that LineLine rows treat
+    as the shaft (shaft_p + s shaft_u, s in [-shaft_length, 0]): the proximal end is one shaft
+    length from the distal end, back along the distal direction."""
+    k = _psms()[0]
+    k.update(_q(k, 5))
+    p, u, lo, hi, _ = C.LineLine._line([k], C.RobotShaft(0))
+    a, b = k.shaft_segment()
+    assert np.allclose(a, p + lo * u, atol=1e-15) and np.allclose(b, p + hi * u, atol=1e-15)
+    assert np.linalg.norm(b - a) == pytest.approx(k.shaft_length, rel=1e-12)
+    assert (b - a) @ k.shaft_u > 0.0
+
+
+def test_invalid_impedance_input_sets_last_valid_to_false():
+    """last_valid is a bool: False after a non-finite input, True after a good one."""
+    from controllers.impedance import MasterImpedance
+
+    imp = MasterImpedance(100.0, 1.0, 0.001)
+    imp.compute(np.array([np.nan, 0.0, 0.0]), np.eye(3), 0.5, np.zeros(3))
+    assert imp.last_valid is False
+    imp.compute(np.zeros(3), np.eye(3), 0.5, np.zeros(3))
+    assert imp.last_valid is True
+
+
+# ----------------------------------------------------------------------------- slerp
+def test_slerp_turns_a_fraction_of_the_way_about_the_relative_axis():
+    """slerp(a, b, s) with b = rot(axis, theta) a is rot(axis, s theta) a (built here from the axis
+    and angle), for b or -b (the shorter arc either way), at s = 0 and 1 too; for a tiny angle
+    (1e-10 rad, where the sine formula would divide by ~0) the result is still that rotation to
+    rounding (a linear blend, to 1e-15); slerp(a, a) is a even when the rounded cosine of a with
+    itself exceeds 1."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        a = Q.normalize(rng.normal(size=4))
+        axis = Q.normalize(rng.normal(size=3))
+        theta = rng.uniform(0.05, 3.0)
+        b = Q.mul(Q.from_axis_angle(axis, theta), a)
+        for s in (0.0, 0.3, 0.5, 1.0):
+            ref = Q.mul(Q.from_axis_angle(axis, s * theta), a)
+            for bb in (b, -b):
+                got = Q.slerp(a, bb, s)
+                assert np.linalg.norm(got) == pytest.approx(1.0, abs=1e-12)
+                # shorter arc: the result turns s*theta from a when b is within 180 deg, else
+                # s*(2 pi - theta) the other way; either way it is sign-equivalent to ref here
+                if theta <= np.pi:
+                    assert min(np.linalg.norm(got - ref), np.linalg.norm(got + ref)) < 1e-12, (theta, s)
+    a = Q.normalize(np.array([0.3, -0.5, 0.7, 0.1]))
+    axis = np.array([0.0, 0.0, 1.0])
+    b = Q.mul(Q.from_axis_angle(axis, 1e-10), a)
+    for s in (0.25, 0.5):
+        ref = Q.mul(Q.from_axis_angle(axis, s * 1e-10), a)
+        assert np.abs(Q.slerp(a, b, s) - ref).max() < 1e-15 and np.abs(ref - a).max() > 1e-12
+    over = [q for q in (Q.normalize(rng.normal(size=4)) for _ in range(2000))
+            if float(np.dot(q, q)) / (np.linalg.norm(q) * np.linalg.norm(q)) > 1.0]
+    assert over
+    for q in over[:5]:
+        assert np.abs(Q.slerp(q, q, 0.4) - q).max() < 1e-15
+
+
+def test_slerp_of_equally_scaled_quaternions_is_that_of_the_unit_ones():
+    """The same rotation scaled by the same factor (1.5 here) on both ends: the angle between them
+    is measured on the normalised quaternions, so the interpolated orientation is unchanged."""
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        a, b = Q.normalize(rng.normal(size=4)), Q.normalize(rng.normal(size=4))
+        for s in (0.2, 0.7):
+            assert np.abs(Q.slerp(1.5 * a, 1.5 * b, s) - Q.slerp(a, b, s)).max() < 1e-12
