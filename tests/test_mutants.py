@@ -738,3 +738,99 @@ def test_slerp_of_equally_scaled_quaternions_is_that_of_the_unit_ones():
         a, b = Q.normalize(rng.normal(size=4)), Q.normalize(rng.normal(size=4))
         for s in (0.2, 0.7):
             assert np.abs(Q.slerp(1.5 * a, 1.5 * b, s) - Q.slerp(a, b, s)).max() < 1e-12
+
+
+# ----------------------------------------------------------------------------- QP: violation, certified, drift rows
+def test_violation_is_the_worst_excess_of_rows_and_bounds_or_zero():
+    """_violation(x) is the largest of the row excesses W x - w, x - ub and lb - x, or 0 when x is
+    strictly inside; each kind on its own."""
+    qp = _certify_qp()
+    qp.W[0, 1] = 1.0
+    qp.w = np.array([0.25, 1.0])
+    x = np.zeros(6)
+    assert qp._violation(x) == 0.0                       # strictly feasible: 0, not a negative margin
+    x[1] = 0.75                                          # row 0: 0.75 - 0.25
+    assert qp._violation(x) == 0.5
+    x[1] = 0.0
+    x[3] = 1.125                                         # ub = 1
+    assert qp._violation(x) == 0.125
+    x[3] = -1.375                                        # lb = -1
+    assert qp._violation(x) == 0.375
+
+
+def test_a_step_that_needs_no_certification_reports_scale_one():
+    """A normal solved step reports scaled = 1 (the certification did not scale it) and a
+    violation within the tolerance."""
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    res = qp.step(sc.q0, [x + [0.0, 0.0, 0.003] for x in t], r)
+    assert res.ok and res.status == "solved"
+    assert res.scaled == 1.0 and res.max_violation <= qp.config.tolerance
+
+
+def _point_rows_qp(drift):
+    from sim_backends.scenes import yaw_base
+
+    k = RobotKinematics("arm", "infant_arm", yaw_base([-0.4, 0.0, 0.0], 0.0))
+    q0 = np.array([0.358, 1.009, 1.951, -1.984, 1.627, -0.033, -0.449])
+    k.update(q0)
+    near, far = k.t + [0.01, 0.0, 0.0], k.t + [0.0, 0.03, 0.0]
+    cons = [C.PointPoint("keep_within", C.RobotPoint(0), C.WorldPoint(near), zone=C.SAFE, d_safe=0.05, eta_d=2.0),
+            C.PointPoint("keep_away", C.RobotPoint(0), C.WorldPoint(far), zone=C.RESTRICTED, d_safe=0.01, eta_d=2.0)]
+    cfg = QPConfig(alpha=0.99, eta=20.0, lambdas=[[0.01] * 7], drift_compensation=drift)
+    return TeleopQP([k], cons, cfg), q0, k.t.copy(), k.r.copy(), (near, far)
+
+
+def test_drift_compensation_of_squared_distance_rows_is_the_shortfall_over_scale_and_dt():
+    """For squared-distance rows (row scale sigma = 2 max(d, d_safe) != 1, unlike planes) the
+    tightening after a step is max(shortfall, 0) / (sigma dt), the shortfall being the slack's
+    first-order prediction along the step (a central difference of the slack, computed here from
+    the tip position) minus its value after the step; a step exactly at the jump threshold is
+    still a step (compensated)."""
+    def slack(k, q, pts):
+        kk = k.clone()
+        kk.update(q)
+        D = [float((kk.t - p) @ (kk.t - p)) for p in pts]
+        return np.array([0.05 ** 2 - D[0], D[1] - 0.01 ** 2]), np.sqrt(D)
+
+    for at_threshold in (False, True):
+        qp, q0, t, r, pts = _point_rows_qp(True)
+        ref, *_ = _point_rows_qp(False)
+        k = qp.kins[0]
+        dq = 0.5 * k.v_max * qp.config.dt * np.array([1.0, -0.7, 0.4, 0.9, -1.0, 0.3, 0.6])
+        if at_threshold:
+            step = (q0 + dq) - q0             # the joint step as the QP forms it, to the last bit
+            qp._dq_jump2 = float(step @ step)
+        for q in (q0, q0 + dq):
+            qp.step([q], [t], [r])
+            ref.step([q], [t], [r])
+        g0, _ = slack(k, q0, pts)
+        eps = 1e-3
+        gp, _ = slack(k, q0 + eps * dq, pts)
+        gm, _ = slack(k, q0 - eps * dq, pts)
+        g1, d1 = slack(k, q0 + dq, pts)
+        short = g0 + (gp - gm) / (2 * eps) - g1
+        sigma = 2.0 * np.maximum(d1, [0.05, 0.01])
+        cap = 10.0 * float(dq @ dq)
+        expected = np.clip(short, 0.0, cap) / (sigma * qp.config.dt)
+        assert short.max() > 1e-9 and np.all(short < cap)
+        assert np.allclose(ref.w - qp.w, expected, rtol=1e-5, atol=1e-9), (ref.w - qp.w, expected)
+
+
+def test_reported_solve_time_is_osqp_time_in_microseconds():
+    """solve_time_us is OSQP's own solve time in microseconds: more than 1 us (no solve of this
+    problem is faster) and no more than the whole step, which is no more than the wall time
+    measured around the call."""
+    import time
+
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    for k in range(3):
+        t0 = time.perf_counter()
+        res = qp.step(sc.q0, [x + [0.0, 0.0, 0.002 * k] for x in t], r)
+        wall_us = (time.perf_counter() - t0) * 1e6
+        assert res.ok and res.solver == "osqp"
+        assert 1.0 < res.solve_time_us <= res.step_time_us <= wall_us
+
