@@ -223,17 +223,17 @@ def pair_configs(wc: W.Workcell) -> list[PairConfig]:
                        force_max=p.force_max, force_rate_max=p.force_rate_max) for p in wc.pairs]
 
 
-def build(wc: W.Workcell, clock=None, t0: float = 0.0) -> System:
-    """Devices, pairs and operators of a validated workcell; the scripts start at clock time ``t0``."""
-    scene = build_scene(wc)
-    opt = sim_options(wc)
-    pairs = pair_configs(wc)
+def operator_plans(wc: W.Workcell, scene: Scene, pairs: list[PairConfig], opt: SimOptions,
+                   which=lambda master: True) -> dict[str, SC.OperatorPlan]:
+    """The scripted operators of the masters ``which`` selects (with an ``operator`` table), by
+    name: each with its pair's scale and registration, its robot's tool pose at the placement,
+    the ``[sim]`` tremor, and the plans built before it (file order). The bridge builds those of
+    its simulated masters; ``sim-dvrk`` those of the masters it stands in for."""
     by_master = {p.master: p for p in pairs}
     home_t, home_r = scene.home_targets()
     plans: dict[str, SC.OperatorPlan] = {}
-    meta: dict = {}
     for i, m in enumerate(wc.masters):
-        if m.operator is None or not type(m.device).simulated:   # a real device's operator is sim-dvrk's
+        if m.operator is None or not which(m):
             continue
         pc = by_master.get(m.name)
         if pc is None:
@@ -245,7 +245,19 @@ def build(wc: W.Workcell, clock=None, t0: float = 0.0) -> System:
             plans[m.name] = SC.build(m.operator, ctx)
         except ValueError as exc:
             raise W.ConfigError(W.source_of(wc), [W.Issue(f"masters[{i}].operator", str(exc), None, False)]) from None
-        meta.update(plans[m.name].meta)
+    return plans
+
+
+def build(wc: W.Workcell, clock=None, t0: float = 0.0) -> System:
+    """Devices, pairs and operators of a validated workcell; the scripts start at clock time ``t0``."""
+    scene = build_scene(wc)
+    opt = sim_options(wc)
+    pairs = pair_configs(wc)
+    home_t, _ = scene.home_targets()
+    plans = operator_plans(wc, scene, pairs, opt, lambda m: type(m.device).simulated)
+    meta: dict = {}
+    for plan in plans.values():
+        meta.update(plan.meta)
     slaves = [_slave(wc, i, k, q, opt, clock) for i, (k, q) in enumerate(zip(scene.kins, scene.q0))]
     masters = [_master(wc, m, plans.get(m.name), opt, t0, clock) for m in wc.masters]
     if wc.duration_s is not None:

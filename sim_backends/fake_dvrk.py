@@ -84,7 +84,7 @@ from sim_backends.operator import ScriptedOperator, SimMaster
 from sim_backends.servo import SimSlave
 
 __all__ = ["HOMING_S", "WATCHDOG_S", "INJECT_KEY", "Injection", "parse_injection", "CrtkState", "Probe",
-           "FakeArm", "FakeMaster", "FakeDvrk", "operator_plans", "zenoh_config", "serving_endpoints"]
+           "FakeArm", "FakeMaster", "FakeDvrk", "zenoh_config", "serving_endpoints"]
 
 HOMING_S = 0.1                 # s, is_busy after 'home'
 # The fake handle's inertia: the force acting on it follows the commanded wrench through a first-order
@@ -821,29 +821,6 @@ class _Joy:
 
 
 # ------------------------------------------------------------------------------------ workcell
-def operator_plans(wc: W.Workcell, scene, pairs, opt: A.SimOptions) -> dict[str, SC.OperatorPlan]:
-    """The masters' scripted operators by name, built as ``assemble.build`` builds them (the
-    pair's scale and registration, the robot's tool pose at its placement, the ``[sim]`` tremor,
-    the other masters' plans in file order)."""
-    by_master = {p.master: p for p in pairs}
-    home_t, home_r = scene.home_targets()
-    plans: dict[str, SC.OperatorPlan] = {}
-    for i, m in enumerate(wc.masters):
-        if m.operator is None:
-            continue
-        pc = by_master.get(m.name)
-        if pc is None:
-            raise W.ConfigError(W.source_of(wc), [W.Issue(f"masters[{i}].operator", "a scripted master that no "
-                                                          "pair uses", None, False)])
-        ctx = SC.ScriptContext(home_tip=home_t[pc.robot], home_quat=home_r[pc.robot], scale=pc.scale,
-                               R_registration=pc.R_registration, tremor_rms_m=opt.tremor_rms_m, others=plans)
-        try:
-            plans[m.name] = SC.build(m.operator, ctx)
-        except ValueError as exc:
-            raise W.ConfigError(W.source_of(wc), [W.Issue(f"masters[{i}].operator", str(exc), None, False)]) from None
-    return plans
-
-
 def serving_endpoints(section: ZenohSection, listen: str | None) -> tuple[list[str], list[str]]:
     """(listen, connect) endpoints of the fake: ``listen`` if given; else where the bridge connects
     (``connect[0]``); else, for a bridge that only listens, connect to its ``listen[0]``."""
@@ -914,7 +891,7 @@ class FakeDvrk:
         scene = A.build_scene(wc)
         opt = A.sim_options(wc)
         pairs = A.pair_configs(wc)
-        plans = operator_plans(wc, scene, pairs, opt)
+        plans = A.operator_plans(wc, scene, pairs, opt)
         self.arms = [FakeArm(r.name, r.device, scene.kins[i], scene.q0[i], opt, self.period_s, log, probe_capacity,
                              watchdog_s) for i, r in enumerate(wc.robots) if r.device.driver == "crtk_zenoh"]
         self.masters = []
