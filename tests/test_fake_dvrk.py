@@ -204,8 +204,10 @@ def test_measured_js_arrives_at_the_ros_period(fake):
     print(f"\nPSM2/measured_js: {len(msgs)} samples in 0.5 s; stamp interval median {1e3 * np.median(dt):.3f} ms, "
           f"p99 {1e3 * np.percentile(dt, 99):.3f} ms, max {1e3 * dt.max():.3f} ms")
     assert 250 <= len(msgs) <= 560                     # 1 kHz, and a loaded VM may skip slots
-    # never faster than the ROS period; most slots served (a loaded VM skips some: not a timing test)
-    assert np.percentile(dt, 10) >= 0.9e-3 and np.median(dt) <= 3e-3
+    # on the ROS period's grid: not faster than it in the median (one late publish followed by an
+    # on-time one makes a short interval), most slots served (a loaded VM skips some; the sample
+    # count above bounds it from both sides). Not a timing test.
+    assert 0.9e-3 <= np.median(dt) <= 3e-3
     assert np.all(dt > 0)                              # every sample newer than the one before
     for m in msgs:
         assert m.position.size == 6 and m.velocity.size == 6 and np.isfinite(m.position).all()
