@@ -84,15 +84,25 @@ _seconds_arg = _duration_arg("seconds", 1.0)
 _minutes_arg = _duration_arg("minutes", 1.0 / 60.0)
 
 
-def _heartbeat_arg(text: str) -> float:
-    """argparse type: a watchdog in ms, in [5, 1000]."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected milliseconds in [5, 1000], found {text!r}") from None
-    if not (math.isfinite(v) and 5.0 <= v <= 1000.0):
-        raise argparse.ArgumentTypeError(f"expected milliseconds in [5, 1000], found {text}")
-    return v
+def _float_arg(doc: str, not_a_number: str, out_of_range: str, ok):
+    """argparse type: a finite float with ``ok(v)``; the messages say what was expected
+    (``not_a_number`` for text that is no number, ``out_of_range`` otherwise)."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{not_a_number}, found {text!r}") from None
+        if not (math.isfinite(v) and ok(v)):
+            raise argparse.ArgumentTypeError(f"{out_of_range}, found {text}")
+        return v
+
+    parse.__doc__ = doc
+    return parse
+
+
+_heartbeat_arg = _float_arg("a watchdog in ms, in [5, 1000]", "expected milliseconds in [5, 1000]",
+                            "expected milliseconds in [5, 1000]", lambda v: 5.0 <= v <= 1000.0)
 
 
 def _steps_arg(text: str) -> int:
@@ -121,26 +131,10 @@ def _beta_arg(text: str) -> float:
     return v
 
 
-def _rate_arg(text: str) -> float:
-    """argparse type: a loop rate in Hz, in [1, 10000]."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a rate in Hz, found {text!r}") from None
-    if not (math.isfinite(v) and 1.0 <= v <= 10_000.0):
-        raise argparse.ArgumentTypeError(f"expected a rate in [1, 10000] Hz, found {text}")
-    return v
-
-
-def _ros_period_arg(text: str) -> float:
-    """argparse type: the fake dVRK's ROS period in s, in (0, 1]."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, found {text!r}") from None
-    if not (math.isfinite(v) and 0.0 < v <= 1.0):
-        raise argparse.ArgumentTypeError(f"expected seconds in (0, 1], found {text}")
-    return v
+_rate_arg = _float_arg("a loop rate in Hz, in [1, 10000]", "expected a rate in Hz",
+                       "expected a rate in [1, 10000] Hz", lambda v: 1.0 <= v <= 10_000.0)
+_ros_period_arg = _float_arg("the fake dVRK's ROS period in s, in (0, 1]", "expected seconds",
+                             "expected seconds in (0, 1]", lambda v: 0.0 < v <= 1.0)
 
 
 def _endpoint_arg(text: str) -> str:

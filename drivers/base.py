@@ -197,8 +197,9 @@ class Device(ABC):
 
     def take_notices(self) -> list[str]:
         """Messages for the operator since the last call (rejected samples and the like), which
-        the bridge turns into events; drivers that have none keep the default."""
-        return []
+        the bridge turns into events; drivers that have none keep the default (called every
+        cycle: nothing is allocated when there is nothing to say)."""
+        return ()
 
 
 class SlaveDevice(Device):

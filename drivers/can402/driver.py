@@ -563,6 +563,8 @@ class Can402Slave(SlaveDevice):
         return None
 
     def take_notices(self) -> list[str]:
+        if not self._notices:         # every cycle: no allocation when there is nothing to say
+            return ()
         out, self._notices = self._notices, []
         return out
 

@@ -245,6 +245,8 @@ class _CrtkDevice:
         return self.state
 
     def take_notices(self) -> list[str]:
+        if not self.rej.notices:      # every cycle: no allocation when there is nothing to say
+            return ()
         out, self.rej.notices = self.rej.notices, []
         return out
 
