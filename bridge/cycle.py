@@ -11,13 +11,16 @@ import numpy as np
 FAULT_LOG_CYCLES = 8  # cycle records a fault event carries (the cycles before it, and its own)
 
 
+ARRAYS = ("q_cmd", "q_meas", "qdot", "t_d", "r_d", "state", "force", "master_pos", "dist")
+
+
 class CycleRecord:
     """What one cycle produced (SI units; ``nan`` where there was no value)."""
 
     __slots__ = ("t", "cycle", "q_cmd", "q_meas", "qdot", "t_d", "r_d", "state", "force",
-                 "master_pos", "qp_ok", "qp_status", "qp_solver", "qp_step_us", "qp_iterations")
+                 "master_pos", "dist", "qp_ok", "qp_status", "qp_solver", "qp_step_us", "qp_iterations")
 
-    def __init__(self, n_joints: int, n_robots: int, n_pairs: int):
+    def __init__(self, n_joints: int, n_robots: int, n_pairs: int, n_rows: int = 0):
         self.t = 0.0
         self.cycle = 0
         self.q_cmd = np.zeros(n_joints)            # rad or m, the setpoints sent
@@ -28,6 +31,7 @@ class CycleRecord:
         self.state = np.zeros(n_pairs, dtype=np.int8)
         self.force = np.zeros((n_pairs, 3))        # N, master force (master base frame)
         self.master_pos = np.full((n_pairs, 3), np.nan)
+        self.dist = np.full(n_rows, np.nan)        # m or rad, VFI distance per row at the setpoints
         self.qp_ok = False                         # a QP step ran this cycle and succeeded
         self.qp_status = ""                        # "" when no QP step ran
         self.qp_solver = ""
@@ -37,7 +41,7 @@ class CycleRecord:
     def copy_from(self, other: "CycleRecord") -> None:
         """Overwrite this record with ``other`` (no allocation)."""
         self.t, self.cycle = other.t, other.cycle
-        for name in ("q_cmd", "q_meas", "qdot", "t_d", "r_d", "state", "force", "master_pos"):
+        for name in ARRAYS:
             np.copyto(getattr(self, name), getattr(other, name))
         self.qp_ok, self.qp_status, self.qp_solver = other.qp_ok, other.qp_status, other.qp_solver
         self.qp_step_us, self.qp_iterations = other.qp_step_us, other.qp_iterations
@@ -54,8 +58,9 @@ class CycleRecord:
 class CycleLog:
     """A ring of ``size`` records; ``current`` is the one being filled this cycle."""
 
-    def __init__(self, n_joints: int, n_robots: int, n_pairs: int, size: int = FAULT_LOG_CYCLES):
-        self.slots = [CycleRecord(n_joints, n_robots, n_pairs) for _ in range(size)]
+    def __init__(self, n_joints: int, n_robots: int, n_pairs: int, size: int = FAULT_LOG_CYCLES,
+                 n_rows: int = 0):
+        self.slots = [CycleRecord(n_joints, n_robots, n_pairs, n_rows) for _ in range(size)]
         self.k = 0
         self.filled = 0
         self.current = self.slots[0]

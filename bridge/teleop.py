@@ -148,8 +148,9 @@ class Bridge:
         self._slave_arrival = [0.0] * len(self.slaves)
         self.t_d = [np.zeros(3) for _ in self.kins]
         self.r_d = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in self.kins]
-        self.cycles = CycleLog(sum(n), len(n), len(self.pairs))
+        self.cycles = CycleLog(sum(n), len(n), len(self.pairs), n_rows=self.qp.m)
         self.recorder = None
+        self.taps: list = []   # bridge.tap.CycleTap: records for telemetry/recording threads
 
     # ------------------------------------------------------------------ operator interface
     @property
@@ -289,8 +290,20 @@ class Bridge:
         except Exception as exc:
             self.fault("bridge", Code.EXCEPTION, f"{type(exc).__name__} while writing commands: {exc}")
 
+    def add_tap(self, slots: int = 256, every: int = 1):
+        """A ``bridge.tap.CycleTap`` of this bridge's records, filled in the publish phase (every
+        ``every``-th cycle). Add taps before the loop starts."""
+        from .tap import CycleTap
+
+        tap = CycleTap(self.record, slots=slots, every=every)
+        self.taps.append(tap)
+        return tap
+
     def publish(self) -> None:
-        """Hand this cycle's record to the recorder (if any), then start the next record."""
+        """Hand this cycle's record to the recorder (if any) and to the taps (copies for other
+        threads: no encoding, no I/O here), then start the next record."""
+        for tap in self.taps:
+            tap.push(self.record)
         if self.recorder is not None:
             try:
                 self.recorder.record(self.record)
@@ -511,6 +524,7 @@ class Bridge:
                 rec.master_pos[p] = np.nan
         res = self.last_result  # the last QP step's (carried over while none runs)
         if res is not None:
+            np.copyto(rec.dist, self.qp.dist)
             rec.qp_ok, rec.qp_status, rec.qp_solver = res.ok, res.status, res.solver
             rec.qp_step_us, rec.qp_iterations = res.step_time_us, res.iterations
 
