@@ -100,10 +100,16 @@ class EventLog:
                  capacity: int = 10_000):
         self._events: deque[Event] = deque(maxlen=max(1, int(capacity)))
         self.sink = sink
+        self.sinks: list[Callable[[Event], None]] = []   # more sinks (add_sink), after ``sink``
         self.coalesce_s = float(coalesce_s)
         self.dropped = 0
         self.suppressed = 0
         self._last: dict[tuple[str, Code], list] = {}   # key -> [t of last kept, count since, cycle]
+
+    def add_sink(self, sink: Callable[[Event], None]) -> None:
+        """Also hand each event to ``sink`` (telemetry, recording, logs). A sink must return at
+        once (queue the event, no I/O): it runs inside the cycle."""
+        self.sinks.append(sink)
 
     @property
     def events(self) -> list[Event]:
@@ -145,5 +151,10 @@ class EventLog:
             try:
                 self.sink(ev)
             except Exception:  # a logging sink must never break the loop
+                pass
+        for sink in self.sinks:
+            try:
+                sink(ev)
+            except Exception:
                 pass
         return ev

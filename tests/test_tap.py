@@ -121,3 +121,15 @@ def test_no_torn_record_under_thread_switches():
     assert seen == sorted(seen) and len(set(seen)) == len(seen)
     assert seen and seen[-1] == n - 1
     assert len(seen) + rd.missed == n
+
+
+def test_event_log_hands_each_event_to_every_sink_and_survives_a_raising_one():
+    from bridge.events import Code, EventLog, Level
+
+    got_a, got_b = [], []
+    log = EventLog(got_a.append, coalesce_s=0.0)
+    log.add_sink(lambda ev: (_ for _ in ()).throw(RuntimeError("sink broke")))
+    log.add_sink(got_b.append)
+    log.emit(1.0, 1, Level.INFO, "bridge", Code.SHUTDOWN, "x")
+    log.emit(2.0, 2, Level.FAULT, "PSM1", Code.SHUTDOWN, "y")
+    assert [e.message for e in got_a] == ["x", "y"] == [e.message for e in got_b]
