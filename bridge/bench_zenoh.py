@@ -140,12 +140,14 @@ def _end_to_end(fake_stats: dict) -> dict:
 
 def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False) -> dict:
     """The end-to-end latency master sample -> PSM servo_jp through the bridge (see the module
-    docstring), over ``seconds`` of the dvrk-zenoh workcell against the fake dVRK, and the CDR
-    codec's microseconds per message type. ``realtime``: the bridge's loop with SCHED_FIFO (off by
+    docstring), over ``seconds`` of the dvrk-zenoh workcell against the fake dVRK, the CDR
+    codec's microseconds per message type, and what a cycle's puts cost the loop, express against
+    batched (``publish``). ``realtime``: the bridge's loop with SCHED_FIFO (off by
     default: pinned at FIFO priority it starves the fake on a 2-core machine)."""
-    from drivers.crtk_zenoh.bench import codec_benchmark
+    from drivers.crtk_zenoh.bench import codec_benchmark, publish_benchmark
 
     codec = codec_benchmark(1.0)
+    publish = publish_benchmark()
     with tempfile.TemporaryDirectory(prefix="bench-zenoh-") as tmp:
         work = pathlib.Path(tmp)
         port = _free_port()
@@ -157,7 +159,7 @@ def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False
         finally:
             fake_stats = fake.stop()
     out = {"seconds": seconds, "period_s": period_s, **_end_to_end(fake_stats),
-           "codec_us": codec, "bridge_loop": _loop_figures(bridge, runner, stats),
+           "codec_us": codec, "publish": publish, "bridge_loop": _loop_figures(bridge, runner, stats),
            "fake_loop": fake_stats.get("loop")}
     return out
 

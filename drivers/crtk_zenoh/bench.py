@@ -100,3 +100,68 @@ def codec_benchmark(seconds: float = 2.0) -> dict[str, dict[str, float]]:
         if was_enabled:
             gc.enable()
     return out
+
+
+def publish_benchmark(cycles: int = 2000, streams: int = 4, size: int = 200) -> dict:
+    """The cost, in the calling thread, of one cycle's puts (``streams`` publishers of ``size``
+    bytes at REAL_TIME priority, congestion control DROP, one cycle a millisecond) and the one-way
+    latency to a subscriber in another session of this process, on loopback, express against
+    batched. Two sessions, multicast scouting off, explicit ``tcp/127.0.0.1`` endpoints."""
+    import json
+    import socket
+    import struct
+
+    import zenoh
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+
+    def config(key: str, endpoint: str):
+        c = zenoh.Config()
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5(key, json.dumps([endpoint]))
+        return c
+
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rx = zenoh.open(config("listen/endpoints", endpoint))
+    tx = zenoh.open(config("connect/endpoints", endpoint))
+    arrivals: list[float] = []
+
+    def on_sample(sample) -> None:   # the subscriber side only: not the bridge's pattern
+        t = time.perf_counter_ns()
+        arrivals.append((t - struct.unpack_from("<q", bytes(sample.payload))[0]) / 1e3)
+
+    out = {}
+    try:
+        sub = rx.declare_subscriber("bench/put/**", on_sample)
+        time.sleep(0.3)
+        for express in (False, True):
+            pubs = [tx.declare_publisher(f"bench/put/{int(express)}/{i}", express=express,
+                                         priority=zenoh.Priority.REAL_TIME,
+                                         congestion_control=zenoh.CongestionControl.DROP)
+                    for i in range(streams)]
+            arrivals.clear()
+            cost = []
+            pad = bytes(max(0, size - 8))
+            for _ in range(cycles):
+                t0 = time.perf_counter_ns()
+                for p in pubs:
+                    p.put(struct.pack("<q", time.perf_counter_ns()) + pad)
+                cost.append((time.perf_counter_ns() - t0) / 1e3)
+                time.sleep(0.001)
+            time.sleep(0.2)
+            for p in pubs:
+                p.undeclare()
+            lat = sorted(arrivals)
+            out["express" if express else "batched"] = {
+                "cycle_puts_us": {"median": round(statistics.median(cost), 1),
+                                  "p99": round(float(np.percentile(cost, 99)), 1)},
+                "latency_us": ({"median": round(statistics.median(lat), 1),
+                                "p99": round(float(np.percentile(lat, 99)), 1)} if lat else None),
+                "received": len(lat), "sent": cycles * streams}
+        sub.undeclare()
+    finally:
+        tx.close()
+        rx.close()
+    return {"streams": streams, "bytes": size, "cycles": cycles, **out}

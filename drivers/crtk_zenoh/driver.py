@@ -3,7 +3,9 @@ with ROS 2 behind zenoh-bridge-ros2dds (keys = topic names, payloads = CDR).
 
 In the loop: every subscriber is a ring channel polled with ``try_recv()`` from ``on_read`` (no
 Python callbacks do work on zenoh threads: they starve under a busy loop); servo streams are
-published express, at REAL_TIME priority, with congestion control DROP.
+published at REAL_TIME priority with congestion control DROP, batched by zenoh's own transmit
+thread unless ``[zenoh] express`` (then the calling thread writes the socket: about 20-25 us a put
+here against 4-5 us, at the same measured latency; ``teleop-bridge bench zenoh`` shows both).
 
 Decoding never trusts the wire. A sample is rejected, counted by reason (``rejected``) and never
 becomes a command when it does not decode, has the wrong type or length (a JointState with 5
@@ -143,6 +145,7 @@ class _CrtkDevice:
                                f"listen {', '.join(zenoh.listen) or 'none'}): {exc}") from None
         self.shared.declare_bridge_token(settings.prefix)
         self._sync = zenoh.clocks_synchronized
+        self._express = zenoh.express
         self.z = self.shared.session
         self.rej = _Rejections()
         self.state = OperatingState.DISABLED
@@ -165,7 +168,7 @@ class _CrtkDevice:
         import zenoh
 
         if servo:
-            pub = self.z.declare_publisher(key, express=True, priority=zenoh.Priority.REAL_TIME,
+            pub = self.z.declare_publisher(key, express=self._express, priority=zenoh.Priority.REAL_TIME,
                                            congestion_control=zenoh.CongestionControl.DROP)
         else:
             pub = self.z.declare_publisher(key)

@@ -45,6 +45,9 @@ class ZenohSection(Strict):
     config_file: str | None = None
     multicast_scouting: bool = False
     lease_s: Annotated[float, Field(ge=0.5, le=60.0, description="link lease: a hung peer is seen gone after it")] = 2.0
+    express: bool = Field(False, description=(
+        "servo streams sent express (unbatched): the loop's own thread then writes the socket, about 20-25 us "
+        "a put on the test VM against 4-5 us batched, at the same measured latency"))
     clocks_synchronized: bool = Field(False, description=(
         "the devices' clocks are synchronised with this PC's (PTP, chrony): a sample's age is taken from "
         "its ROS stamp; otherwise a sample is as old as its arrival"))
