@@ -6,6 +6,8 @@
   teleop-bridge bench controller|loop|soak|zenoh
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
+  teleop-bridge sim-can --config FILE [--bandwidth-hz HZ] [--duration S] [--inject SPEC ...]
+                        [--stats FILE.json]   (simulated CAN drives over python-can-remote)
 
 SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
 a second one exits at once (128 + the signal number) after zeroing the masters.
@@ -137,6 +139,10 @@ _ros_period_arg = _float_arg("the fake dVRK's ROS period in s, in (0, 1]", "expe
                              "expected seconds in (0, 1]", lambda v: 0.0 < v <= 1.0)
 
 
+_bandwidth_arg = _float_arg("a servo bandwidth in Hz, in (0, 1000]", "expected a bandwidth in Hz",
+                            "expected a bandwidth in (0, 1000] Hz", lambda v: 0.0 < v <= 1000.0)
+
+
 def _endpoint_arg(text: str) -> str:
     """argparse type: an explicit zenoh endpoint, e.g. tcp/127.0.0.1:7447."""
     import re
@@ -146,14 +152,22 @@ def _endpoint_arg(text: str) -> str:
     return text
 
 
-def _inject_arg(text: str):
-    """argparse type: a fault injection SPEC of sim-dvrk (sim_backends.fake_dvrk.parse_injection)."""
-    from sim_backends.fake_dvrk import parse_injection
+def _spec_arg(module: str, parser: str):
+    """argparse type: a fault injection SPEC, parsed by ``module.parser`` (imported when used)."""
 
-    try:
-        return parse_injection(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    def parse(text: str):
+        import importlib
+
+        try:
+            return getattr(importlib.import_module(module), parser)(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return parse
+
+
+_inject_arg = _spec_arg("sim_backends.fake_dvrk", "parse_injection")          # sim-dvrk --inject
+_can_inject_arg = _spec_arg("sim_backends.sim_can", "parse_can_injection")    # sim-can --inject
 
 
 def _writable_dir(flag: str, path, what: str = "folder") -> pathlib.Path:
@@ -350,14 +364,16 @@ def workcell_table(wc, source) -> str:
 
 
 class _StopOnSignal:
-    """SIGTERM and SIGINT for sim-dvrk: the first stops the loop (its name is returned by the
-    instance, the loop's ``should_stop``), a second exits at once with 128 + its number."""
+    """SIGTERM and SIGINT for sim-dvrk and sim-can: the first stops the loop (its name is returned
+    by the instance, the loop's ``should_stop``), a second exits at once with 128 + its number.
+    ``prog`` and ``stopping`` (what the stop does) are for the line on stderr."""
 
-    def __init__(self):
+    def __init__(self, prog: str = "sim-dvrk", stopping: str = "tokens undeclared, session closed"):
         import signal
 
         self.signals = (signal.SIGTERM, signal.SIGINT)
         self.reason: str | None = None
+        self.prog, self.stopping = prog, stopping
         self._previous: dict = {}
 
     def __call__(self) -> str | None:
@@ -383,10 +399,10 @@ class _StopOnSignal:
         name = signal.Signals(signum).name
         if self.reason is None:
             self.reason = name
-            os.write(2, f"sim-dvrk: {name} received: stopping (tokens undeclared, session closed); a second "
+            os.write(2, f"{self.prog}: {name} received: stopping ({self.stopping}); a second "
                         f"signal exits at once\n".encode())
             return
-        os.write(2, f"sim-dvrk: second signal ({name}): exiting at once with status {128 + signum}\n".encode())
+        os.write(2, f"{self.prog}: second signal ({name}): exiting at once with status {128 + signum}\n".encode())
         os._exit(128 + signum)
 
 
@@ -443,6 +459,81 @@ def _sim_dvrk(args) -> int:
         stats_path.write_text(json.dumps(stats))
         print(f"sim-dvrk: stats: {stats_path}", file=sys.stderr)
     return EXIT_OK
+
+
+def _sim_can(args) -> int:
+    from . import workcell as W
+
+    try:
+        stats_path = _writable_file("--stats", args.stats) if args.stats else None
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        wc = W.load(args.config)
+        from sim_backends.sim_can import SimCanServer, SimCanSetupError
+
+        server = SimCanServer(wc, bandwidth_hz=args.bandwidth_hz)
+    except W.ConfigError as exc:
+        print(_config_errors(exc), file=sys.stderr)
+        return EXIT_CONFIG
+    except SimCanSetupError as exc:
+        print(f"teleop-bridge: configuration error: {args.config}: {exc.path}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    for inj in args.inject:
+        try:
+            server.check_injection(inj)
+        except ValueError as exc:
+            print(f"teleop-bridge: --inject {inj.text}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        server.open()
+    except ImportError as exc:
+        print(f"teleop-bridge: sim-can needs python-can-remote (pip install python-can-remote): {exc}",
+              file=sys.stderr)
+        return EXIT_CONFIG
+    except (SimCanSetupError, OSError) as exc:   # a port in use; a vcan interface that is not there
+        where = getattr(exc, "path", "can.buses")
+        print(f"teleop-bridge: configuration error: {args.config}: {where}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    stdin = _stdin_lines(server.submit)
+    try:
+        with _StopOnSignal("sim-can", "connections closed, buses shut down") as stop:
+            server.serve(duration=args.duration, should_stop=stop, injections=args.inject)
+        stats = server.stats()
+    finally:
+        server.close()
+        if stdin is not None:
+            stdin.join(0.0)
+    drives = stats.get("drives", {})
+    states = sorted({d["state"] for d in drives.values()})
+    print(f"sim-can: stopped{' by ' + server.stop_reason if server.stop_reason else ''} after "
+          f"{server.elapsed_s:.1f} s, {stats.get('frames', 0)} frames, {len(drives)} drives "
+          f"({', '.join(states)}); connections closed", file=sys.stderr)
+    if stats_path is not None:
+        stats_path.write_text(json.dumps(stats))
+        print(f"sim-can: stats: {stats_path}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _stdin_lines(handle):
+    """A daemon thread passing each line of standard input to ``handle`` (sim-can's run-time
+    injections), or None when stdin is closed or not there."""
+    import threading
+
+    if sys.stdin is None or sys.stdin.closed:
+        return None
+
+    def run():
+        try:
+            for line in sys.stdin:
+                if line.strip():
+                    handle(line.strip())
+        except (OSError, ValueError):   # stdin closed under us
+            pass
+    th = threading.Thread(target=run, name="sim-can-stdin", daemon=True)
+    th.start()
+    return th
 
 
 def _bench(args) -> int:
@@ -516,6 +607,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "kill, each with an optional @SECONDS after start")
     f.add_argument("--stats", help="write counters and the latency probe as JSON here at exit")
     f.set_defaults(func=_sim_dvrk)
+    g = sub.add_parser("sim-can", help="simulated CiA 402 drives: serve the workcell's can402 buses to a bridge "
+                       "in another process (python-can-remote on 127.0.0.1)")
+    g.add_argument("--config", required=True, help="workcell file with can402 robots whose buses are interface "
+                   "\"remote\", channel \"ws://127.0.0.1:PORT/\" (e.g. deploy/configs/infant-can.toml)")
+    g.add_argument("--bandwidth-hz", type=_bandwidth_arg, help="the drives' servo bandwidth in Hz (default: the "
+                   "workcell's [sim] servo_bandwidth_hz)")
+    g.add_argument("--duration", type=_seconds_arg, help="seconds to serve (default: until SIGTERM/SIGINT)")
+    g.add_argument("--inject", type=_can_inject_arg, action="append", default=[], metavar="SPEC",
+                   help="fault injection, repeatable (also at run time, one SPEC a line on stdin): "
+                        "BUS:NODE:emcy[:CODE[:REGISTER]], BUS:NODE:following_error, BUS:NODE:following_error_bit, "
+                        "BUS:NODE:leave_enabled, BUS:NODE:heartbeat_loss, BUS:NODE:tpdo_loss, BUS:NODE:bus_off, "
+                        "BUS:NODE:clear, kill, each with an optional @SECONDS after start")
+    g.add_argument("--stats", help="write the counters (per bus and drive) and the injections as JSON here at exit")
+    g.set_defaults(func=_sim_can)
     return p
 
 

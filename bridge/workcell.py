@@ -976,8 +976,8 @@ def check(wc: Workcell) -> list[Issue]:
 
 
 def _check_can(wc: Workcell, kin_models: dict, err) -> None:
-    """can402 robots: a [can] section, known buses, one robot per bus (its SYNC producer), node
-    ids unique on a bus, one axis per joint (``lead_m`` exactly on the prismatic ones), and every
+    """can402 robots: a [can] section, known buses, a ``remote`` bus's channel on 127.0.0.1, one
+    robot per bus (its SYNC producer), node ids unique on a bus, one axis per joint (``lead_m`` exactly on the prismatic ones), and every
     bus's load at the loop period within ``can402.BUS_LOAD_LIMIT`` (worst-case bit stuffing)."""
     from controllers.kinematics import joint_types
 
@@ -998,6 +998,11 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
             err(f"can.buses[{j}].channel", f"can.buses[{channels[key]}] already uses {b.interface} channel "
                 f"{b.channel!r}", b.channel)
         channels.setdefault(key, j)
+        if b.interface == "remote":
+            try:
+                can402.remote_port(b.channel)
+            except ValueError as exc:
+                err(f"can.buses[{j}].channel", str(exc), b.channel)
     owner: dict[str, str] = {}
     nodes: dict[tuple[str, int], str] = {}
     on_bus: dict[str, list] = {b: [] for b in buses}

@@ -80,6 +80,7 @@ from drivers.crtk_zenoh import cdr
 from drivers.crtk_zenoh.settings import ZenohSection, arm_keys, master_keys
 from drivers.mock import EMULATED_HEARTBEAT_S, IDENTITY_QUATERNION
 from sim_backends import scripts as SC
+from sim_backends.inject import split_at
 from sim_backends.operator import ScriptedOperator, SimMaster
 from sim_backends.servo import SimSlave
 
@@ -127,16 +128,7 @@ def parse_injection(text: str) -> Injection:
     """An injection SPEC (see the module docstring); ValueError saying what is wrong."""
     if not isinstance(text, str):
         raise ValueError(f"{_SPEC_HELP}, found {text!r}")
-    raw = text.strip()
-    at = None
-    if "@" in raw:
-        raw, _, t = raw.rpartition("@")
-        try:
-            at = float(t)
-        except ValueError:
-            raise ValueError(f"{text!r}: expected @SECONDS (a number >= 0) at the end, found @{t}") from None
-        if not (math.isfinite(at) and at >= 0.0):
-            raise ValueError(f"{text!r}: expected @SECONDS (a number >= 0) at the end, found @{t}")
+    raw, at = split_at(text)
     parts = raw.split(":")
     if parts == ["kill"]:
         return Injection("kill", at_s=at, text=text.strip())

@@ -15,17 +15,40 @@ send). A fault reset (controlword bit 7 rising) clears the latched fault.
 ``SimCanNetwork`` holds the drives of a workcell's ``can402`` robots on their buses. In one
 process (unit tests, python-can ``virtual``) call ``pump(now)`` after each bridge cycle (frames
 are handled in order, deterministically), or ``serving()`` for a thread that answers while the
-driver's blocking set-up runs. ``teleop-bridge sim-can`` runs it in its own process.
+driver's blocking set-up runs. ``run_forever`` serves on the real clock, one thread per bus that
+wakes on a frame or when a heartbeat is due.
+
+``SimCanServer`` is ``teleop-bridge sim-can``: the drives in their own process, the way real
+drives are separate devices. A bus with ``interface = "remote"`` (channel
+``ws://127.0.0.1:PORT/``) is a python-can ``virtual`` bus of this process that the drives sit on,
+served by a python-can-remote ``RemoteServer`` bound to 127.0.0.1:PORT: one listening port per
+bus, all in this one process, because a RemoteServer serves exactly one channel (its own
+configuration overrides the client's), and each websocket client gets its own ``virtual`` bus on
+that channel, so the bridge's frames reach the drives (and every other client) and theirs reach
+it. A frame crosses one websocket hop each way. A bus on a SocketCAN ``vcan*`` interface is used
+as it is (the kernel carries it between processes); ``virtual`` (in-process only) and real CAN
+interfaces are refused: simulated drives never go on a bus that may carry real ones.
+Fault injection (``CanInjection``, ``parse_can_injection``): ``BUS:NODE:WHAT`` with WHAT one of
+``INJECTIONS`` (``emcy`` takes ``:CODE[:REGISTER]``, hex or decimal), ``BUS:NODE:clear`` (ends the
+ongoing ones), or ``kill`` (``os._exit(9)``: every connection drops at once); ``@T`` = T s after
+serving started. Given at start or, at run time, one SPEC a line on standard input.
 Positions are int32 counts, velocities counts/s; times are seconds on the clock given.
 """
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
+import os
+import sys
 import threading
 import time
+from dataclasses import dataclass
+from typing import Callable, Iterable
 
 from drivers.can402 import protocol as P
+from drivers.can402.settings import remote_port
+from sim_backends.inject import split_at
 from sim_backends.servo import servo_step
 
 _OBJECT_SIZE = {P.CONTROLWORD: 2, P.STATUSWORD: 2, P.MODES_OF_OPERATION: 1, P.MODES_DISPLAY: 1,
@@ -37,6 +60,9 @@ _PDO_COMM = {P.RPDO1_COMM: P.RPDO1_BASE, P.TPDO1_COMM: P.TPDO1_BASE, P.TPDO2_COM
 _PDO_MAP = {P.RPDO1_MAP: P.RPDO1_COMM, P.TPDO1_MAP: P.TPDO1_COMM, P.TPDO2_MAP: P.TPDO2_COMM}
 INJECTIONS = ("following_error", "following_error_bit", "leave_enabled", "emcy", "heartbeat_loss", "tpdo_loss",
               "bus_off")
+
+
+HEARTBEAT_IDLE_S = 0.05         # the longest a bus thread sleeps without a frame
 
 
 class SimDrive:
@@ -360,12 +386,54 @@ class SimCanNetwork:
             for d in self.all_drives():
                 d.reset_time()
 
-    def run_forever(self, stop: threading.Event | None = None, interval_s: float = 0.0002) -> None:
-        """Serve on real time until ``stop`` is set (``teleop-bridge sim-can``)."""
+    def run_forever(self, stop: threading.Event | None = None) -> None:
+        """Serve on real time until ``stop`` is set: one thread per bus (``serve_bus``)."""
         stop = stop or threading.Event()
+        threads = [threading.Thread(target=self.serve_bus, args=(name, stop), name=f"sim-can-{name}", daemon=True)
+                   for name in self.buses]
+        for th in threads:
+            th.start()
+        try:
+            stop.wait()
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(2.0)
+
+    def serve_bus(self, name: str, stop: threading.Event) -> None:
+        """Answer the frames of one bus as they arrive (a blocking receive that wakes when the next
+        heartbeat is due), on the real clock, until ``stop`` is set."""
+        bus, drives = self.buses[name], self.drives[name]
+        recv = bus.recv
         while not stop.is_set():
-            if not self.pump(time.monotonic()):
-                time.sleep(interval_s)
+            now = time.monotonic()
+            wait = HEARTBEAT_IDLE_S
+            for d in drives:
+                period = d.od[(P.HEARTBEAT_PRODUCER, 0)] * 1e-3
+                if period:
+                    wait = min(wait, 0.0 if d.hb_t is None else d.hb_t + period - now)
+            try:
+                m = recv(timeout=max(wait, 0.0))
+            except Exception:          # the bus was shut down under us (close)
+                if stop.is_set():
+                    return
+                raise
+            with self._lock:
+                now = time.monotonic()
+                if m is not None:
+                    self.frames += 1
+                    if not (m.is_error_frame or m.is_extended_id or m.is_remote_frame):
+                        data = bytes(m.data)
+                        for d in drives:
+                            d.on_frame(m.arbitration_id, data, now)
+                for d in drives:
+                    d.tick(now)
+
+    @contextlib.contextmanager
+    def locked(self):
+        """Hold off the bus threads (an injection from another thread)."""
+        with self._lock:
+            yield self
 
     def close(self) -> None:
         for bus in self.buses.values():
@@ -392,3 +460,277 @@ def network_for(wc, clock=None, bandwidth_hz: float | None = None, buses: dict |
     used = {b for b, _ in drives}
     return SimCanNetwork({k: v for k, v in spec.items() if k in used}, drives, clock)
 
+
+
+# ----------------------------------------------------------------------------- sim-can
+INJECT_WHAT = (*INJECTIONS, "clear")
+_SPEC_HELP = ("expected BUS:NODE:WHAT with WHAT one of " + ", ".join(INJECT_WHAT)
+              + " (emcy[:CODE[:REGISTER]]), or kill, each with an optional @SECONDS")
+STATUS_PERIOD_S = 5.0
+
+
+@dataclass(frozen=True)
+class CanInjection:
+    """One fault injection of ``sim-can``: ``what`` in ``INJECT_WHAT`` or ``kill``; the drive
+    (``bus``, ``node``); ``code``/``register`` of an ``emcy``; ``at_s`` s after serving started."""
+
+    what: str
+    bus: str | None = None
+    node: int | None = None
+    code: int = 0x2310
+    register: int = 0x03
+    at_s: float | None = None
+    text: str = ""
+
+
+def parse_can_injection(text: str) -> CanInjection:
+    """A ``sim-can`` injection SPEC (see the module docstring); ValueError saying what is wrong."""
+    if not isinstance(text, str):
+        raise ValueError(f"{_SPEC_HELP}, found {text!r}")
+    raw, at = split_at(text)
+    spec = text.strip()
+    if raw == "kill":
+        return CanInjection("kill", at_s=at, text=spec)
+    parts = raw.split(":")
+    if len(parts) >= 3 and parts[0] and parts[2] in INJECT_WHAT and (len(parts) == 3 or parts[2] == "emcy"):
+        try:
+            node = int(parts[1])
+            nums = [int(x, 0) for x in parts[3:5]]
+        except ValueError:
+            raise ValueError(f"{_SPEC_HELP}, found {spec!r}") from None
+        if len(parts) <= 5 and 1 <= node <= 127:
+            code, register = (nums + [None, None])[:2]
+            if code is not None and not 0 < code <= 0xFFFF or register is not None and not 0 <= register <= 0xFF:
+                raise ValueError(f"{spec!r}: an EMCY code is 0x0001-0xFFFF and an error register 0x00-0xFF")
+            return CanInjection(parts[2], parts[0], node, 0x2310 if code is None else code,
+                                0x03 if register is None else register, at, spec)
+    raise ValueError(f"{_SPEC_HELP}, found {spec!r}")
+
+
+def _stderr_log(text: str) -> None:
+    sys.stderr.write(f"sim-can: {text}\n")
+    sys.stderr.flush()
+
+
+class SimCanSetupError(ValueError):
+    """A bus of the workcell that sim-can cannot serve, or a port it cannot listen on: the
+    message names the bus (``path``: its key in the file)."""
+
+    def __init__(self, path: str, message: str):
+        super().__init__(message)
+        self.path = path
+
+
+class SimCanServer:
+    """``teleop-bridge sim-can``: the workcell's simulated drives in this process, their buses
+    served to a bridge in another one (see the module docstring).
+
+    ``SimCanServer(wc)`` checks the buses (SimCanSetupError naming the bus) and builds the drives;
+    ``open()`` binds every remote bus's port on 127.0.0.1 (SimCanSetupError: in use, say);
+    ``serve(duration, should_stop, injections)`` runs the bus threads; ``close()`` closes every
+    websocket (the bridge sees the bus lost), the servers and the buses; ``stats()``."""
+
+    def __init__(self, wc, bandwidth_hz: float | None = None, log: Callable[[str], None] = _stderr_log):
+        if not any(r.device.driver == "can402" for r in wc.robots) or wc.can is None:
+            raise SimCanSetupError("robots", "no can402 robot: sim-can has nothing to serve")
+        self.wc, self.log = wc, log
+        used = {a.bus for r in wc.robots if r.device.driver == "can402" for a in r.device.axes}
+        self.ports: dict[str, int] = {}
+        override = {}
+        for j, b in enumerate(wc.can.buses):
+            if b.name not in used:
+                continue
+            where = f"can.buses[{j}]"
+            if b.interface == "remote":
+                self.ports[b.name] = remote_port(b.channel)
+                override[b.name] = ("virtual", f"sim-can/{b.name}/{os.getpid()}")
+            elif b.interface == "socketcan" and b.channel.startswith("vcan"):
+                pass
+            elif b.interface == "virtual":
+                raise SimCanSetupError(f"{where}.interface", f"bus {b.name!r}: a virtual bus exists in one process "
+                                       "only, a bridge in another could not reach it: give it interface = \"remote\" "
+                                       "and channel = \"ws://127.0.0.1:PORT/\"")
+            else:
+                raise SimCanSetupError(f"{where}.interface", f"bus {b.name!r} is {b.interface} channel {b.channel!r}: "
+                                       "sim-can puts simulated drives only on interface = \"remote\" "
+                                       "(ws://127.0.0.1:PORT/) or a SocketCAN vcan*, never on a bus that may carry "
+                                       "real drives")
+        self._override = override
+        self._bandwidth = bandwidth_hz
+        self.net: SimCanNetwork | None = None
+        self.servers: dict[str, object] = {}
+        self._server_threads: list[threading.Thread] = []
+        self.injections: list[dict] = []
+        self.ignored_injections = 0
+        self._pending: list[CanInjection] = []
+        self._queue: list[CanInjection] = []
+        self._queue_lock = threading.Lock()
+        self.t_start: float | None = None
+        self.elapsed_s: float | None = None
+        self.stop_reason: str | None = None
+        self.connections: dict[str, int] = {}
+
+    # -- set-up
+    def check_injection(self, inj: CanInjection) -> None:
+        """ValueError if ``inj`` names a bus or node that is not served here."""
+        if inj.what == "kill":
+            return
+        drives = {(a.bus, a.node) for r in self.wc.robots if r.device.driver == "can402" for a in r.device.axes}
+        if (inj.bus, inj.node) not in drives:
+            raise ValueError(f"no drive {inj.bus}:{inj.node}; served: "
+                             + ", ".join(f"{b}:{n}" for b, n in sorted(drives)))
+
+    def open(self) -> None:
+        """Bind every remote bus's port on 127.0.0.1, then put the drives on their buses."""
+        from can_remote import RemoteServer
+
+        logging.getLogger("can_remote").setLevel(logging.WARNING)
+        buses = {j: b for j, b in enumerate(self.wc.can.buses) if b.name in self.ports}
+        try:
+            for j, b in buses.items():
+                port = self.ports[b.name]
+                try:
+                    srv = RemoteServer("127.0.0.1", port, interface="virtual", channel=self._override[b.name][1])
+                except OSError as exc:
+                    raise SimCanSetupError(f"can.buses[{j}].channel", f"bus {b.name!r}: cannot listen on "
+                                           f"127.0.0.1:{port}: {exc.strerror or exc}") from None
+                self.servers[b.name] = srv
+            self.net = network_for(self.wc, bandwidth_hz=self._bandwidth, buses=self._override)
+        except BaseException:
+            self.close()
+            raise
+        for name, srv in self.servers.items():
+            th = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.1}, name=f"sim-can-ws-{name}",
+                                  daemon=True)
+            th.start()
+            self._server_threads.append(th)
+        where = [f"{name} on ws://127.0.0.1:{self.ports[name]}/" if name in self.ports else
+                 f"{name} on socketcan {dict((b.name, b.channel) for b in self.wc.can.buses)[name]}"
+                 for name in self.net.buses]
+        self.log("buses: " + ", ".join(where) + " (python-can-remote, bound to 127.0.0.1 only)")
+
+    def close(self) -> None:
+        """Close every client's websocket, stop the servers and the buses (idempotent)."""
+        for srv in self.servers.values():
+            for proto in list(srv.clients):
+                proto.running = False
+                try:
+                    proto.close()
+                except OSError:
+                    pass
+            if self._server_threads:      # serve_forever runs: stop it (shutdown waits for it)
+                srv.shutdown()
+            srv.server_close()
+        self.servers.clear()
+        self._server_threads.clear()
+        if self.net is not None:
+            net, self.net = self.net, None
+            net.close()
+
+    # -- injection
+    def submit(self, text: str, source: str = "stdin") -> None:
+        """A SPEC from another thread (standard input): parsed, checked, applied by the serve loop."""
+        try:
+            inj = parse_can_injection(text)
+            self.check_injection(inj)
+        except ValueError as exc:
+            self.ignored_injections += 1
+            self.log(f"inject ignored: {exc}")
+            return
+        with self._queue_lock:
+            self._queue.append(inj)
+
+    def apply(self, inj: CanInjection, source: str) -> None:
+        el = 0.0 if self.t_start is None else time.monotonic() - self.t_start
+        if inj.what == "kill":
+            self.log(f"inject {inj.text} ({source}, t={el:.3f} s): exiting at once (os._exit(9)); every "
+                     "connection drops")
+            os._exit(9)
+        with self.net.locked():
+            d = self.net.drive(inj.bus, inj.node)
+            if inj.what == "clear":
+                d.clear()
+            else:
+                d.inject(inj.what, inj.code, inj.register)
+        self.injections.append({"spec": inj.text, "source": source, "t_s": round(el, 6)})
+        self.log(f"inject {inj.text} ({source}, t={el:.3f} s)")
+
+    def _injections_due(self, el: float) -> None:
+        with self._queue_lock:
+            queued, self._queue = self._queue, []
+        for inj in queued:
+            if inj.at_s is not None and inj.at_s > el:
+                self._pending.append(inj)
+            else:
+                self.apply(inj, "stdin")
+        self._pending.sort(key=lambda i: i.at_s)
+        while self._pending and self._pending[0].at_s <= el:
+            inj = self._pending.pop(0)
+            self.apply(inj, f"scheduled @{inj.at_s:g} s")
+
+    # -- serving
+    def serve(self, duration: float | None = None, should_stop: Callable[[], object] | None = None,
+              injections: Iterable[CanInjection] = ()) -> dict:
+        """Serve until ``duration`` s passed or ``should_stop()`` is true; returns ``stats()``."""
+        if self.net is None:
+            raise RuntimeError("SimCanServer.serve: open() first")
+        stop = threading.Event()
+        threads = [threading.Thread(target=self.net.serve_bus, args=(name, stop), name=f"sim-can-{name}",
+                                    daemon=True) for name in self.net.buses]
+        self.t_start = t0 = time.monotonic()
+        for inj in injections:
+            self.check_injection(inj)
+            if inj.at_s is None or inj.at_s <= 0.0:
+                self.apply(inj, "--inject")
+            else:
+                self._pending.append(inj)
+        for th in threads:
+            th.start()
+        n = sum(len(ds) for ds in self.net.drives.values())
+        self.log(f"serving {n} drives on {len(self.net.buses)} buses, servo bandwidth "
+                 f"{self.net.all_drives()[0].omega / (2 * math.pi):g} Hz; injections on stdin, one SPEC a line")
+        next_status = STATUS_PERIOD_S
+        try:
+            while True:
+                el = time.monotonic() - t0
+                why = should_stop() if should_stop is not None else None
+                if why:
+                    self.stop_reason = why if isinstance(why, str) else "stop requested"
+                    break
+                if duration is not None and el >= duration:
+                    break
+                self._injections_due(el)
+                if el >= next_status:
+                    next_status += STATUS_PERIOD_S
+                    self.log(f"{el:.0f} s: {self._status()}")
+                time.sleep(0.01)
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(2.0)
+            self.elapsed_s = time.monotonic() - t0
+        return self.stats()
+
+    def _clients(self) -> dict[str, int]:
+        return {name: len(srv.clients) for name, srv in self.servers.items()}
+
+    def _status(self) -> str:
+        states: dict[str, int] = {}
+        for d in self.net.all_drives():
+            states[d.state.value] = states.get(d.state.value, 0) + 1
+        return (f"frames {self.net.frames}; drives " + ", ".join(f"{v} {k}" for k, v in states.items())
+                + "; clients " + ", ".join(f"{k} {v}" for k, v in self._clients().items()))
+
+    def stats(self) -> dict:
+        """Counters per bus and per drive, the injections, the time served."""
+        out = {"elapsed_s": self.elapsed_s, "stopped_by": self.stop_reason,
+               "ports": dict(self.ports), "injections": list(self.injections),
+               "ignored_injections": self.ignored_injections}
+        if self.net is not None:
+            out["frames"] = self.net.frames
+            out["clients"] = self._clients()
+            out["drives"] = {f"{bus}:{d.node}": {"state": d.state.value, "nmt": P.HB_NAMES.get(d.nmt, d.nmt),
+                                                 "syncs": d.syncs, "rpdos": d.rpdos, "position": d.position(),
+                                                 "injected": sorted(d.injected)}
+                             for bus, ds in self.net.drives.items() for d in ds}
+        return out

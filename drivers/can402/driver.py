@@ -23,8 +23,8 @@ answered; a TPDO that arrives late is taken in the next read.
 Faults, latched until an explicit enable: a heartbeat missing beyond its axis's timeout or one
 that says the node left operational, an EMCY (code and error register decoded), a statusword
 that leaves OPERATION ENABLED or shows the following-error bit, no TPDO from an axis for
-``TPDO_MISSING_SYNCS`` SYNCs, a failed send, a bus-off or error-passive error frame. The snapshot
-then reports FAULT with the node and the reason in ``status`` (the bridge's watchdog faults the
+``can.tpdo_missing_syncs`` SYNCs (default 3), a failed send, a bus-off or error-passive error
+frame, a ``remote`` bus whose connection closed (receive failed). The snapshot then reports FAULT with the node and the reason in ``status`` (the bridge's watchdog faults the
 same cycle), every axis gets quick-stop (0x02) and its last target (nothing that moves). ``enable``
 clears the latch and walks every axis again (fault reset 0x80 on a rising edge, then the walk),
 cycle by cycle; ``not_ready`` says which node is not there yet.
@@ -47,9 +47,9 @@ from drivers.base import DeviceStatus, OperatingState, SlaveCommand, SlaveDevice
 from . import protocol as P
 from .settings import Can402Axis, Can402Settings, CanBus, CanSection
 
-TPDO_MISSING_SYNCS = 3          # SYNCs without a TPDO from an axis that are a FAULT
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
 PLAUSIBLE_SLACK_S = 0.005       # added to the time since the last sample in the speed plausibility bound
+REMOTE_OPEN_TIMEOUT_S = 10.0    # a remote bus's connect, websocket upgrade and bus request
 
 
 class CanSetupError(RuntimeError):
@@ -57,44 +57,105 @@ class CanSetupError(RuntimeError):
 
 
 class _Link:
-    """One bus of the robot: the python-can bus, and its bad-frame burst."""
+    """One bus of the robot: the python-can bus, and its bad-frame burst. A ``remote`` bus is a
+    python-can-remote websocket to ``teleop-bridge sim-can``: opened with a bound wait, and a
+    receive that fails (the connection closed) marks the link lost (``lost``: why)."""
 
     def __init__(self, spec: CanBus):
         self.spec = spec
         self.name = spec.name
         self.bus = None
         self.burst = 0
+        self.lost: str | None = None
         self._message = None
 
     def open(self) -> None:
         import can
 
-        kw = {} if self.spec.interface in ("virtual", "remote") else {"bitrate": self.spec.bitrate}
+        self._message = can.Message
+        if self.spec.interface == "remote":
+            self.bus = self._open_remote(can)
+            return
+        kw = {} if self.spec.interface == "virtual" else {"bitrate": self.spec.bitrate}
         try:
             self.bus = can.Bus(interface=self.spec.interface, channel=self.spec.channel, **kw)
-            self._message = can.Message
         except Exception as exc:   # can.CanError, OSError (no such device), ImportError (an interface's module)
             raise CanSetupError(f"bus {self.name}: cannot open {self.spec.interface} channel "
                                 f"{self.spec.channel!r}: {exc}") from None
 
+    def _open_remote(self, can):
+        """can.Bus(interface="remote") in a thread, waited for at most REMOTE_OPEN_TIMEOUT_S (the
+        websocket upgrade itself has no timeout: a server that accepts and never answers would
+        block configure)."""
+        import threading
+
+        url = self.spec.channel
+        box: dict = {}
+
+        def connect():
+            try:
+                box["bus"] = can.Bus(interface="remote", channel=url)
+            except Exception as exc:
+                box["error"] = exc
+        th = threading.Thread(target=connect, name=f"can-remote-{self.name}", daemon=True)
+        th.start()
+        th.join(REMOTE_OPEN_TIMEOUT_S)
+        where = f"bus {self.name}: cannot open remote channel {url!r}"
+        if th.is_alive():
+            raise CanSetupError(f"{where}: no answer within {REMOTE_OPEN_TIMEOUT_S:g} s")
+        exc = box.get("error")
+        if exc is None:
+            return box["bus"]
+        if isinstance(exc, can.CanInterfaceNotImplementedError) or isinstance(exc, ImportError):
+            raise CanSetupError(f"{where}: python-can-remote is not installed (pip install python-can-remote)")
+        if isinstance(exc, ConnectionRefusedError):
+            raise CanSetupError(f"{where}: nothing listens there (is teleop-bridge sim-can running on this "
+                                "workcell file?)")
+        raise CanSetupError(f"{where}: {type(exc).__name__}: {exc}")
+
     def send(self, cob_id: int, data: bytes) -> None:
+        if self.lost is not None:
+            raise ConnectionError(self.lost)
         self.bus.send(self._message(arbitration_id=cob_id, data=data, is_extended_id=False))
 
     def drain(self) -> list:
         out = []
+        if self.lost is not None:
+            return out
         recv = self.bus.recv
         while True:
-            m = recv(timeout=0.0)
+            try:
+                m = recv(timeout=0.0)
+            except Exception as exc:   # remote: the websocket closed (WebsocketClosed), a server error
+                self.lost = f"receive failed: {type(exc).__name__}: {exc}"
+                return out
             if m is None:
                 return out
             out.append(m)
 
     def close(self) -> None:
-        if self.bus is not None:
+        bus, self.bus = self.bus, None
+        if bus is None:
+            return
+        if self.spec.interface != "remote":
+            bus.shutdown()
+            return
+        # RemoteBus.shutdown waits without a bound for the server to close; here at most 1 s
+        import can
+
+        try:
+            bus.remote_protocol.close()
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
+                bus.remote_protocol.recv(0.05)
+        except Exception:           # WebsocketClosed: the server closed its side; or the socket is gone
+            pass
+        finally:
             try:
-                self.bus.shutdown()
-            finally:
-                self.bus = None
+                bus.socket.close()
+            except OSError:
+                pass
+            can.BusABC.shutdown(bus)
 
 
 class _Axis:
@@ -321,7 +382,11 @@ class Can402Slave(SlaveDevice):
     # ------------------------------------------------------------------ frames in
     def _poll(self, now: float) -> None:
         for link in self.links.values():
+            lost = link.lost
             frames = link.drain()
+            if link.lost is not lost:
+                self._trip(f"bus {link.name}: {link.lost} (the connection to {link.spec.channel} is lost; restart "
+                           "the bridge)")
             bad_before = sum(v for (b, _), v in self.bad.items() if b == link.name)
             for m in frames:
                 self._frame(link, m, now)
@@ -449,7 +514,7 @@ class Can402Slave(SlaveDevice):
             ax.fresh = False
             if setup:
                 continue
-            if ax.missing >= TPDO_MISSING_SYNCS and (self._running or self._walking):
+            if ax.missing >= self.can.tpdo_missing_syncs and (self._running or self._walking):
                 self._trip(f"{ax.label}: no TPDO for {ax.missing} SYNCs")
             if ax.hb_t is not None and now - ax.hb_t > ax.spec.heartbeat_timeout_s:
                 self._trip(f"{ax.label}: heartbeat lost (none for {(now - ax.hb_t) * 1e3:.1f} ms, timeout "
@@ -554,6 +619,9 @@ class Can402Slave(SlaveDevice):
                 ax.target = ax.position
 
     def not_ready(self, now: float, timeout_s: float) -> str | None:
+        for link in self.links.values():
+            if link.lost is not None:
+                return f"bus {link.name}: {link.lost}: restart the bridge to connect again"
         if self._walking:
             return "402 state walk: " + (self._walk_report() or "finishing")
         for ax in self.axes:

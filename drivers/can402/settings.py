@@ -14,6 +14,7 @@ exceeds ``BUS_LOAD_LIMIT`` is an error naming the bus, its load and what to chan
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Annotated, ClassVar, Literal
 
@@ -35,9 +36,27 @@ BusName = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_.-]{0,31}$",
                                description="a letter, then letters, digits, _ . - (at most 32)")]
 
 
+REMOTE_HOST = "127.0.0.1"           # interface "remote": python-can-remote on this machine only
+_REMOTE_URL = re.compile(r"ws://127\.0\.0\.1:([0-9]{1,5})/?")
+
+
+def remote_port(channel: str) -> int:
+    """The TCP port of a ``remote`` bus's channel, ``ws://127.0.0.1:PORT/``; otherwise ValueError
+    saying what is expected (not what was found) (the transport of ``teleop-bridge sim-can`` stays on this machine:
+    no other host, no TLS, no path)."""
+    m = _REMOTE_URL.fullmatch(channel)
+    port = int(m.group(1)) if m else 0
+    if not 1 <= port <= 65535:
+        raise ValueError(f"expected ws://{REMOTE_HOST}:PORT/ with PORT in 1-65535 (python-can-remote on this "
+                         "machine, e.g. teleop-bridge sim-can)")
+    return port
+
+
 class CanBus(Strict):
     """One CAN bus (a SocketCAN interface, or a simulated bus): python-can's ``interface``,
-    ``channel`` and ``bitrate``. The robot whose axes are on it is its only SYNC producer."""
+    ``channel`` and ``bitrate``. The robot whose axes are on it is its only SYNC producer.
+    ``remote`` is python-can-remote (a websocket) to ``teleop-bridge sim-can`` on this machine:
+    the channel is ``ws://127.0.0.1:PORT/``."""
 
     name: BusName
     interface: Literal["socketcan", "virtual", "remote", "pcan", "kvaser", "slcan", "ixxat", "vector"] = "socketcan"
@@ -47,12 +66,16 @@ class CanBus(Strict):
 
 
 class CanSection(Strict):
-    """The CAN buses of the workcell (``[[can.buses]]``) and the timeouts of the blocking set-up
-    steps (SDO, NMT, the CiA 402 state walk), which run before the loop starts."""
+    """The CAN buses of the workcell (``[[can.buses]]``), the timeouts of the blocking set-up
+    steps (SDO, NMT, the CiA 402 state walk), which run before the loop starts, and how many SYNCs
+    an axis's TPDO may be missing before that is a FAULT."""
 
     buses: Annotated[list[CanBus], Field(min_length=1, max_length=16)]
     sdo_timeout_s: Annotated[float, Field(gt=0.0, le=10.0, description="s per SDO request")] = 0.5
     state_timeout_s: Annotated[float, Field(gt=0.0, le=30.0, description="s for NMT and the 402 state walk")] = 2.0
+    tpdo_missing_syncs: Annotated[int, Field(ge=1, le=10, description="SYNCs in a row without an axis's TPDO that "
+                                             "are a FAULT; 3 for drives on a CAN bus, more only to try things over "
+                                             "sim-can's websockets on a loaded machine")] = 3
 
 
 class Can402Axis(Strict):
