@@ -3,7 +3,7 @@
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
-  teleop-bridge bench controller|loop|soak|zenoh
+  teleop-bridge bench controller|loop|soak|zenoh|can [--driver mock|crtk_zenoh|can402]
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
   teleop-bridge sim-can --config FILE [--bandwidth-hz HZ] [--duration S] [--inject SPEC ...]
@@ -547,6 +547,14 @@ def _bench(args) -> int:
         from .bench_zenoh import zenoh
 
         out = zenoh(seconds=args.seconds)
+    elif args.what == "can":
+        from .bench_can import can
+
+        out = can(seconds=args.seconds)
+    elif args.driver == "can402":
+        from .bench_can import loop_can402
+
+        out = loop_can402(seconds=args.seconds)
     elif args.driver == "crtk_zenoh":
         from .bench_zenoh import loop_crtk_zenoh
 
@@ -579,12 +587,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file")
     c.set_defaults(func=_check_config)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh"])
-    b.add_argument("--driver", choices=["mock", "crtk_zenoh"], default="mock",
-                   help="loop: mock devices (default), or crtk_zenoh against sim-dvrk in another process "
-                        "(reported next to the mock run)")
+    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "can"])
+    b.add_argument("--driver", choices=["mock", "crtk_zenoh", "can402"], default="mock",
+                   help="loop: mock devices (default), crtk_zenoh against sim-dvrk or can402 against sim-can in "
+                        "another process (reported next to the mock run)")
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
-    b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
+    b.add_argument("--seconds", type=_seconds_arg, default=10.0,
+                   help="loop, zenoh: seconds per run; can: seconds per measurement (default 10)")
     b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")
     b.set_defaults(func=_bench)
     f = sub.add_parser("sim-dvrk", help="a fake dVRK: serve the workcell's crtk_zenoh robots and masters over zenoh")

@@ -65,7 +65,7 @@ class Runner:
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
             progress_every_s: float = 0.5, enable: bool = True,
             should_stop: Callable[[], object] | None = None):
-        """Start the devices, enable (unless ``enable`` is False), loop for ``duration`` s or
+        """Start the devices, enable (unless ``enable`` is False or a device did not start), loop for ``duration`` s or
         until ``should_stop()`` is true (checked before each cycle; a string it returns is the
         reason, e.g. ``"SIGTERM"``, kept in ``stop_reason`` and in a ``stop_requested`` event).
         Then hold (every slave its current setpoint again, every master zero force), shut the
@@ -74,8 +74,8 @@ class Runner:
         loop's ``CycleStats``; ``progress(elapsed, duration)`` is called every ``progress_every_s``."""
         b = self.bridge
         self.stop_reason = None
-        b.startup()
-        if enable:
+        # a device that did not start leaves the bridge in FAULT: no enable (the run ends in FAULT)
+        if b.startup() and enable:
             b.enable()
         pending = sorted(actions, key=lambda a: a[0])
         t0 = self.clock.now()

@@ -215,17 +215,18 @@ class Bridge:
 
     def startup(self) -> bool:
         """Configure and activate every device; False (with events) if any failed."""
-        ok = True
+        failed = []
         for dev in self._devices():
             for step in (dev.configure, dev.activate):
                 st = step()
                 if not st.ok or dev.lifecycle is Lifecycle.ERROR:
-                    self.emit(Level.FAULT, dev.name, Code.DEVICE_START, st.message or f"{step.__name__} failed")
-                    ok = False
+                    failed.append(st.message or f"{dev.name}: {step.__name__} failed")
+                    self.emit(Level.FAULT, dev.name, Code.DEVICE_START, failed[-1])
                     break
-        if not ok:
-            self.fault("bridge", Code.STARTUP, "a device failed to start; see the events before this one")
-        return ok
+        if failed:
+            more = f" (and {len(failed) - 1} more; see the events before this one)" if len(failed) > 1 else ""
+            self.fault("bridge", Code.STARTUP, f"a device failed to start: {failed[0]}{more}")
+        return not failed
 
     def shutdown(self) -> None:
         """Hold and zero forces one last time, then deactivate and shut the devices down."""

@@ -33,3 +33,55 @@ SLOW_REAL_CLOCK = {"period_s = 0.001                # 1 kHz": "period_s = 0.005"
                    "overrun_fault_count = 10": "overrun_fault_count = 100",
                    "master_timeout_s = 0.003": "master_timeout_s = 0.015",
                    "slave_timeout_s = 0.003": "slave_timeout_s = 0.015"}
+
+
+class RealClockLoop:
+    """A bridge built from a workcell file in this process, stepped on the real clock at its
+    period (for the two-process tests: the devices are served by another process)."""
+
+    def __init__(self, cfg):
+        import time
+
+        from bridge import assemble as A
+        from bridge import workcell as W
+        from bridge.clock import RealClock
+        from bridge.teleop import Bridge
+
+        self._sleep = time.sleep
+        self.wc = W.load(cfg)
+        self.clock = RealClock()
+        sysm = A.build(self.wc, clock=self.clock)
+        self.system = sysm
+        self.b = Bridge(sysm.scene, sysm.slaves, sysm.masters, sysm.pairs, sysm.params)
+        assert self.b.startup(), [e.message for e in self.b.events]
+        self.k = 0
+        self.next = self.clock.now()
+
+    def run(self, seconds, until=None, each=None):
+        """Step for ``seconds`` or until ``until(bridge)``; ``each(bridge)`` after every cycle."""
+        b, dt = self.b, self.b.dt
+        t_end = self.clock.now() + seconds
+        while self.clock.now() < t_end:
+            b.step(self.k, self.clock.now())
+            self.k += 1
+            if each is not None:
+                each(b)
+            if until is not None and until(b):
+                return True
+            self.next += dt
+            delay = self.next - self.clock.now()
+            if delay > 0:
+                self._sleep(delay)
+            else:
+                self.next = self.clock.now()
+        return False
+
+    def follow(self, timeout=20.0):
+        from bridge.teleop import TeleopState
+
+        self.b.enable()
+        ok = self.run(timeout, lambda b: b.state is TeleopState.FOLLOWING)
+        assert ok, [f"{e.source}: {e.message}" for e in self.b.events][-8:]
+
+    def close(self):
+        self.b.shutdown()

@@ -20,11 +20,8 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from bridge import assemble as A  # noqa: E402
-from bridge import workcell as W  # noqa: E402
-from bridge.clock import RealClock  # noqa: E402
-from bridge.teleop import Bridge, TeleopState  # noqa: E402
-from conftest import shipped_variant  # noqa: E402
+from bridge.teleop import TeleopState  # noqa: E402
+from conftest import RealClockLoop, shipped_variant  # noqa: E402
 from test_fake_dvrk import Fake, _free_port  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -86,38 +83,8 @@ def test_dvrk_priority_end_to_end_through_zenoh(tmp_path, beta):
     assert board["max_violation_mm"] <= 0.1 and board["min_distance_mm"] < 2.0 + 0.5, board      # pressed
 
 
-class _Loop:
+class _Loop(RealClockLoop):
     """A bridge in this process over the fake, stepped on the real clock at its period."""
-
-    def __init__(self, cfg):
-        self.wc = W.load(cfg)
-        self.clock = RealClock()
-        sysm = A.build(self.wc, clock=self.clock)
-        self.b = Bridge(sysm.scene, sysm.slaves, sysm.masters, sysm.pairs, sysm.params)
-        assert self.b.startup(), [e.message for e in self.b.events]
-        self.k = 0
-        self.next = self.clock.now()
-
-    def run(self, seconds, until=None):
-        b, dt = self.b, self.b.dt
-        t_end = self.clock.now() + seconds
-        while self.clock.now() < t_end:
-            b.step(self.k, self.clock.now())
-            self.k += 1
-            if until is not None and until(b):
-                return True
-            self.next += dt
-            delay = self.next - self.clock.now()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                self.next = self.clock.now()
-        return False
-
-    def follow(self, timeout=20.0):
-        self.b.enable()
-        ok = self.run(timeout, lambda b: b.state is TeleopState.FOLLOWING)
-        assert ok, [f"{e.source}: {e.message}" for e in self.b.events][-8:]
 
     def fault_after(self, fake, spec, timeout=2.0):
         """Inject ``spec`` in the fake at run time; the bridge's time to FAULT (s) and the event."""
@@ -128,9 +95,6 @@ class _Loop:
         dt = time.monotonic() - t0
         faults = [e for e in self.b.events[n0:] if e.level == "fault"]
         return dt, faults
-
-    def close(self):
-        self.b.shutdown()
 
 
 def test_faults_through_the_wire_hold_and_recover_on_enable(tmp_path):

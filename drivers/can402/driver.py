@@ -135,27 +135,31 @@ class _Link:
 
     def close(self) -> None:
         bus, self.bus = self.bus, None
-        if bus is None:
-            return
-        if self.spec.interface != "remote":
-            bus.shutdown()
-            return
-        # RemoteBus.shutdown waits without a bound for the server to close; here at most 1 s
-        import can
+        if bus is not None:
+            close_bus(bus)
 
+
+def close_bus(bus) -> None:
+    """Shut a python-can bus down; a remote one (``RemoteBus.shutdown`` waits without a bound for
+    the server to close its side) is given at most 1 s, then its socket is closed."""
+    import can
+
+    if not hasattr(bus, "remote_protocol"):
+        bus.shutdown()
+        return
+    try:
+        bus.remote_protocol.close()
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            bus.remote_protocol.recv(0.05)
+    except Exception:           # WebsocketClosed: the server closed its side; or the socket is gone
+        pass
+    finally:
         try:
-            bus.remote_protocol.close()
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end:
-                bus.remote_protocol.recv(0.05)
-        except Exception:           # WebsocketClosed: the server closed its side; or the socket is gone
+            bus.socket.close()
+        except OSError:
             pass
-        finally:
-            try:
-                bus.socket.close()
-            except OSError:
-                pass
-            can.BusABC.shutdown(bus)
+        can.BusABC.shutdown(bus)
 
 
 class _Axis:
@@ -543,6 +547,9 @@ class Can402Slave(SlaveDevice):
 
     # ------------------------------------------------------------------ the loop
     def on_read(self, now: float) -> SlaveSnapshot:
+        for link in self.links.values():
+            if link.bus is None:
+                raise CanSetupError(f"bus {link.name} is not open: configure did not succeed")
         if not self._loop_started:         # first read of the loop: the bridge clock starts here
             self._loop_started = True
             self._sync_t = self._write_t = now

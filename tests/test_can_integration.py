@@ -1,0 +1,307 @@
+"""The bridge and the simulated CiA 402 drives (`teleop-bridge sim-can`) as two processes, over
+python-can-remote websockets on 127.0.0.1: the infant peg transfer end to end on the real clock,
+faults injected in the sim-can process and caught by the bridge, and sim-can's errors and exit.
+
+Timing on these shared 2-core VMs (the bridge, sim-can and the test compete for two cores with
+other jobs): the runs use a 5 ms period (the longest the can402 driver serves; 2 ms, the shipped
+file's, was not tried here end to end), 50 ms watchdogs (the schema's cap), a TPDO budget of 10
+SYNCs (50 ms; 3 on a real bus) and 100 ms drive heartbeat timeouts. In trials at 5 ms, with 3
+SYNCs a TPDO round arrived three or more cycles late a few times in 2000 cycles (once 12
+cycles, 60 ms: the whole sim-can process held up), which the default budget rightly calls a
+FAULT. No SCHED_FIFO: a FIFO bridge pinned to a CPU would starve sim-can's threads on that CPU."""
+import json
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("can_remote")
+
+from bridge import assemble as A  # noqa: E402
+from bridge import workcell as W  # noqa: E402
+from bridge.teleop import TeleopState  # noqa: E402
+from conftest import RealClockLoop, shipped_variant  # noqa: E402
+from drivers.can402 import protocol as P  # noqa: E402
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+START_TIMEOUT_S = 60.0
+SHIPPED_PORTS = (54701, 54702, 54703, 54704)
+LOOSE = {"period_s = 0.002                # 500 Hz: see the bus load above":
+         "period_s = 0.005\noverrun_fault_count = 100",
+         "master_timeout_s = 0.006        # 3 periods": "master_timeout_s = 0.05",
+         "slave_timeout_s = 0.006": "slave_timeout_s = 0.05",
+         "sdo_timeout_s = 0.5": "sdo_timeout_s = 0.5\ntpdo_missing_syncs = 10",
+         "heartbeat_timeout_s = 0.03": "heartbeat_timeout_s = 0.1",
+         "velocity_pdo = true": "velocity_pdo = false"}
+PLAIN_REAL_CLOCK = "\n[loop.realtime]\nfreeze_gc = true\n"
+ONE_TRANSFER = {"transfers = 3": "transfers = 1"}
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _workcell(tmp_path, extra=None, ports=None) -> tuple[pathlib.Path, list[int]]:
+    ports = ports or _free_ports(4)
+    moved = {f"ws://127.0.0.1:{old}/": f"ws://127.0.0.1:{new}/" for old, new in zip(SHIPPED_PORTS, ports)}
+    return shipped_variant(tmp_path, "infant-can", {**LOOSE, **moved, **(extra or {})}, append=PLAIN_REAL_CLOCK), ports
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]))
+
+
+class SimCan:
+    """`teleop-bridge sim-can` in a subprocess: stderr to a file, injections through its stdin."""
+
+    def __init__(self, tmp_path, cfg, *extra: str):
+        self.stats_path = tmp_path / "sim-can-stats.json"
+        self.err_path = tmp_path / "sim-can-stderr.txt"
+        with self.err_path.open("w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim-can", "--config", str(cfg),
+                                          "--stats", str(self.stats_path), *extra],
+                                         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, cwd=tmp_path,
+                                         env=_env())
+        try:
+            self.wait_for(lambda: "sim-can: serving " in self.stderr, START_TIMEOUT_S, "the 'serving' line")
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def wait_for(self, pred, timeout: float, what: str):
+        t_end = time.monotonic() + timeout
+        while not pred():
+            if self.proc.poll() is not None:
+                pytest.fail(f"sim-can exited ({self.proc.returncode}) before {what}:\n{self.stderr}")
+            if time.monotonic() > t_end:
+                pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{self.stderr[-3000:]}")
+            time.sleep(0.005)
+
+    def inject(self, spec: str) -> None:
+        self.proc.stdin.write(f"{spec}\n".encode())
+        self.proc.stdin.flush()
+
+    def close(self) -> tuple[int, dict]:
+        """SIGTERM, then the exit status and the stats."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stdin:
+            try:
+                self.proc.stdin.close()
+            except BrokenPipeError:
+                pass
+        stats = json.loads(self.stats_path.read_text()) if self.stats_path.exists() else {}
+        return self.proc.returncode, stats
+
+
+def _bridge_run(tmp_path, cfg, duration) -> tuple[int, dict, str]:
+    summary = tmp_path / "summary.json"
+    p = subprocess.run([sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--duration", str(duration),
+                        "--quiet", "--out", str(tmp_path / "out"), "--summary", str(summary)],
+                       capture_output=True, text=True, timeout=duration + 120, cwd=tmp_path, env=_env())
+    return p.returncode, json.loads(summary.read_text()) if summary.exists() else {}, p.stderr
+
+
+def test_infant_peg_transfer_end_to_end_on_sim_can(tmp_path):
+    """sim-can and `teleop-bridge run` as two processes on the real clock, the file switched to
+    sim-can's ports only: the arms follow to the end and the same fixture checks as in simulated
+    time hold, with tolerances for the transport (stated at each assertion). One transfer (the
+    script is 14.8 s)."""
+    cfg, _ = _workcell(tmp_path, ONE_TRANSFER)
+    sim = SimCan(tmp_path, cfg)
+    try:
+        rc, s, err = _bridge_run(tmp_path, cfg, 15.5)
+    finally:
+        sim_rc, stats = sim.close()
+    assert rc == 0, err
+    assert s["final_state"] == "FOLLOWING" and not s["faults"], s["faults"]
+    c = s["constraints"]
+    entry = max(c[f"{side}/entry_sphere"]["max_violation_mm"] for side in ("left", "right"))
+    planes = max(v["max_violation_mm"] for k, v in c.items() if "/cuboid/" in k)
+    # simulated time at 1 ms: 0.05 and 0.014 mm (0.015 mm entry at 5 ms). Here a 5 ms period, the
+    # servo model integrated on the real clock in another process, a websocket each way, and
+    # overruns (70-130 in trials, load 4-5): the entry spheres were crossed by 0.31 mm, the walls
+    # by 0.011 mm. Bounds: 0.5 mm (the plain VFI's leak on hardware in the paper) and 0.1 mm.
+    assert entry <= 0.5 and planes <= 0.1, (entry, planes)
+    # the operators really pressed: shafts at the entry-sphere boundary, tips at the walls
+    assert min(c[f"{side}/entry_sphere"]["max_distance_mm"] for side in ("left", "right")) > 1.9
+    assert min(v["min_distance_mm"] for k, v in c.items() if "/cuboid/" in k) < 0.5
+    codes = [e["code"] for e in s["events"] if e["source"] == "right"]
+    assert "clutched" in codes and codes.count("following") >= 2
+    # the readings were the drives': every drive took the bridge's SYNCs and RPDOs all along
+    assert sim_rc == 0 and stats["stopped_by"] == "SIGTERM", sim.stderr[-2000:]
+    assert len(stats["drives"]) == 14
+    for name, d in stats["drives"].items():
+        assert d["syncs"] >= 0.9 * s["cycles"] and d["rpdos"] >= 0.9 * s["cycles"], (name, d, s["cycles"])
+
+
+class _Loop(RealClockLoop):
+    """The bridge in this process over sim-can; records the targets each cycle sends."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.sent: list[list[int]] = []
+
+    def record(self, b):
+        self.sent.append(list(self.system.slaves[0].targets))
+
+    def fault_after(self, sim, spec, timeout=2.0):
+        """Inject ``spec`` in sim-can; the time to the bridge's FAULT and the fault events."""
+        n0 = len(self.b.events)
+        sim.inject(spec)
+        t0 = time.monotonic()
+        assert self.run(timeout, lambda b: b.state is TeleopState.FAULT, self.record), \
+            f"no FAULT after {spec}: {[e.message for e in self.b.events[n0:]]}\n{sim.stderr[-1500:]}"
+        return time.monotonic() - t0, [e for e in self.b.events[n0:] if e.level == "fault"]
+
+
+# spec, what the fault event says, the time bound after the injection reached sim-can (s)
+WIRE_FAULTS = [
+    ("left-b:5:emcy:0x2310:0x03", "node 5 on bus left-b (joint 5): EMCY 0x2310 output current, error register "
+     "0x03 (generic, current)", 0.1),
+    ("left-a:2:following_error", "node 2 on bus left-a (joint 2): EMCY 0x8611 following error", 0.1),
+    ("left-b:6:bus_off", "bus left-b: bus-off (controller error frame)", 0.1),
+    # the driver's budget (10 SYNCs) and the bridge's staleness watchdog (50 ms) are the same time
+    # here: whichever counts first reports it (in tests/test_can402.py the driver's 3 SYNCs do)
+    ("left-a:3:tpdo_loss", ("node 3 on bus left-a (joint 3): no TPDO for 10 SYNCs", "joint state is"), 0.05 + 0.1),
+    ("left-b:7:heartbeat_loss", "node 7 on bus left-b (joint 7): heartbeat lost", 0.1 + 0.1),
+]
+
+
+def test_faults_injected_in_sim_can_are_caught_held_and_recovered_on_enable(tmp_path):
+    """Each fault injected in the sim-can process at run time (its stdin): one fault event naming
+    the node and the decoded reason, within the watchdog's time plus 0.1 s for the transport and
+    this VM; no RPDO target that moves afterwards; every drive of the arm quick-stopped; back to
+    following only on an explicit enable. Then sim-can killed: a FAULT naming the lost bus."""
+    cfg, _ = _workcell(tmp_path)
+    sim = SimCan(tmp_path, cfg)
+    loop = None
+    try:
+        loop = _Loop(cfg)
+        loop.follow()
+        loop.run(0.5, each=loop.record)
+        for spec, text, limit in WIRE_FAULTS:
+            dt, faults = loop.fault_after(sim, spec)
+            assert len(faults) == 1 and faults[0].source == "left", [e.message for e in faults]
+            assert any(t in faults[0].message for t in ((text,) if isinstance(text, str) else text)), \
+                faults[0].message
+            assert dt <= limit, (spec, dt)
+            frozen = loop.sent[-1]
+            loop.run(0.3, each=loop.record)
+            assert all(t == frozen for t in loop.sent[-50:]), spec      # held: no target moves
+            dev = loop.system.slaves[0]
+            assert all(ax.controlword == P.CW_QUICK_STOP for ax in dev.axes)
+            assert loop.b.state is TeleopState.FAULT                     # no recovery by itself
+            sim.inject(f"{spec.split(':')[0]}:{spec.split(':')[1]}:clear")
+            loop.run(0.2)
+            loop.follow()                                                # explicit enable recovers
+            loop.run(0.3, each=loop.record)
+            assert loop.b.state is TeleopState.FOLLOWING
+        n0 = len(loop.b.events)
+        sim.inject("kill")
+        assert loop.run(2.0, lambda b: b.state is TeleopState.FAULT)
+        faults = [e for e in loop.b.events[n0:] if e.level == "fault"]
+        assert len(faults) == 1 and "receive failed" in faults[0].message and "is lost" in faults[0].message, \
+            [e.message for e in faults]
+        assert sim.proc.wait(10) == 9
+    finally:
+        if loop is not None:
+            loop.close()
+        sim.close()
+    stats = sim.stats_path
+    assert not stats.exists()          # killed: no stats
+
+
+def _cli(tmp_path, *args, timeout=60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=tmp_path, env=_env())
+
+
+def test_sim_can_stops_on_sigterm_and_writes_its_stats(tmp_path):
+    cfg, ports = _workcell(tmp_path)
+    sim = SimCan(tmp_path, cfg, "--inject", "right-a:4:tpdo_loss@0.5")
+    sim.wait_for(lambda: "inject right-a:4:tpdo_loss@0.5 (scheduled @0.5 s" in sim.stderr, 10, "the scheduled injection")
+    rc, stats = sim.close()
+    assert rc == 0
+    assert "sim-can: SIGTERM received: stopping (connections closed, buses shut down)" in sim.stderr
+    assert stats["stopped_by"] == "SIGTERM" and stats["ports"] == dict(zip(["left-a", "left-b", "right-a", "right-b"],
+                                                                           ports))
+    assert stats["drives"]["right-a:4"]["injected"] == ["tpdo_loss"]
+    assert stats["injections"][0]["spec"] == "right-a:4:tpdo_loss@0.5"
+    assert stats["drives"]["left-a:1"]["nmt"] == "pre-operational" and stats["frames"] == 0
+    # each drive starts at the file's placement, in its axis's counts
+    wc = W.load(cfg)
+    q0 = A.build_scene(wc).q0
+    for r, q in zip(wc.robots, q0):
+        for a, qj in zip(r.device.axes, q):
+            assert stats["drives"][f"{a.bus}:{a.node}"]["position"] == round((qj - a.offset) * a.counts_per_unit())
+
+
+def test_sim_can_errors_are_one_line_with_an_exit_status(tmp_path):
+    cfg, ports = _workcell(tmp_path)
+    # a port in use: exit 3, naming the bus and the port
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", ports[1]))
+        busy.listen()
+        p = _cli(tmp_path, "sim-can", "--config", str(cfg), "--duration", "1")
+    assert p.returncode == 3, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == (
+        f"teleop-bridge: configuration error: {cfg}: can.buses[1].channel: bus 'left-b': cannot listen on "
+        f"127.0.0.1:{ports[1]}: Address already in use")
+    # a virtual bus cannot be shared with another process: exit 3
+    (tmp_path / "virtual").mkdir()
+    virt, _ = _workcell(tmp_path / "virtual", {'interface = "remote"            # sim-can on this machine; the lab: "socketcan"\n'
+                                   f'channel = "ws://127.0.0.1:{54701}/"': 'interface = "virtual"\nchannel = "x"'},
+                        ports=[54701, *ports[1:]])
+    p = _cli(tmp_path, "sim-can", "--config", str(virt), "--duration", "1")
+    assert p.returncode == 3 and "can.buses[0].interface: bus 'left-a': a virtual bus exists in one process only" \
+        in p.stderr, p.stderr
+    # a bad channel URL: the file's validation, exit 3
+    (tmp_path / "bad").mkdir()
+    bad = shipped_variant(tmp_path / "bad", "infant-can", {"ws://127.0.0.1:54702/": "ws://192.168.1.5:54702/"})
+    p = _cli(tmp_path, "sim-can", "--config", str(bad), "--duration", "1")
+    assert p.returncode == 3 and "can.buses[1].channel: expected ws://127.0.0.1:PORT/" in p.stderr, p.stderr
+    assert "found 'ws://192.168.1.5:54702/'" in p.stderr
+    # a bad --inject: exit 2, naming the flag; a drive that is not served: exit 2
+    p = _cli(tmp_path, "sim-can", "--config", str(cfg), "--inject", "left-a:1:explode")
+    assert p.returncode == 2 and "argument --inject: expected BUS:NODE:WHAT" in p.stderr, p.stderr
+    p = _cli(tmp_path, "sim-can", "--config", str(cfg), "--inject", "left-a:9:emcy")
+    assert p.returncode == 2 and "--inject left-a:9:emcy: no drive left-a:9" in p.stderr, p.stderr
+
+
+def test_a_bridge_without_sim_can_says_so_in_one_line(tmp_path):
+    """Nothing listens on the file's ports: the run does not start its loop, the reason names the
+    bus, the URL and what to start; exit status 4 (a FAULT at start-up), in seconds."""
+    cfg, ports = _workcell(tmp_path)
+    t0 = time.monotonic()
+    rc, s, err = _bridge_run(tmp_path, cfg, 1.0)
+    assert time.monotonic() - t0 < 60
+    assert rc == 4, err
+    want = (f"bus left-a: cannot open remote channel 'ws://127.0.0.1:{ports[0]}/': nothing listens there (is "
+            "teleop-bridge sim-can running on this workcell file?)")
+    assert want in err, err
+    assert s["final_state"] == "FAULT"
