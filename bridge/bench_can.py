@@ -324,8 +324,8 @@ def can(seconds: float = 5.0, period_s: float = PERIOD_S) -> dict:
         finally:
             remote["sim_can"] = {k: v for k, v in sim.stop().items() if k in ("frames", "elapsed_s", "stopped_by")}
         out["remote"] = remote
-    out["note"] = ("virtual: python-can virtual buses in this process (the drives answer from a thread for the "
-                   "round trips, are pumped between cycles for driver_cycle_us); remote: python-can-remote to "
+    out["note"] = ("virtual: python-can virtual buses in this process (the drives answer from a thread per bus "
+                   "for the round trips, are pumped between cycles for driver_cycle_us); remote: python-can-remote to "
                    "teleop-bridge sim-can in another process on 127.0.0.1; no SCHED_FIFO")
     return out
 
@@ -337,13 +337,14 @@ def _ok(status, dev) -> None:
 
 def loop_can402(seconds: float = 10.0, period_s: float = PERIOD_S) -> dict:
     """``bench loop --driver can402``: the loop figures of the infant-can workcell doing its CAN
-    I/O (14 axes, 4 buses) against sim-can in another process, next to the mock-device loop run
-    in the same session at the same period (``bench.loop``). Default settings only: gc frozen,
-    no SCHED_FIFO (pinned at FIFO priority the loop starves sim-can on a 2-core machine)."""
+    I/O (14 axes, 4 buses) against sim-can in another process at ``period_s``, next to the
+    mock-device loop run in the same session (``bench.loop``, at its 1 kHz). Default settings
+    only: gc frozen, no SCHED_FIFO (pinned at FIFO priority the loop starves sim-can on a 2-core
+    machine)."""
     from . import bench
     from .bench_zenoh import _loop_figures, _run_bridge
 
-    mock = bench.loop(seconds=seconds, period_s=period_s)
+    mock = bench.loop(seconds=seconds)     # at its own 1 kHz (its watchdogs are 3 ms: it faults at 5 ms)
     with tempfile.TemporaryDirectory(prefix="bench-loop-can-") as tmp:
         work = pathlib.Path(tmp)
         cfg = work / "infant-can-bench.toml"
@@ -356,6 +357,6 @@ def loop_can402(seconds: float = 10.0, period_s: float = PERIOD_S) -> dict:
             sim_stats = sim.stop()
     return {"period_s": period_s, "mock": mock, "can402": {"default": run},
             "sim_can": {k: sim_stats.get(k) for k in ("frames", "elapsed_s")},
-            "note": "mock: the infant workcell on mock devices (bench loop); can402: the infant-can workcell "
-                    "against sim-can in another process (python-can-remote on 127.0.0.1), the same machine, "
-                    "session and period; no SCHED_FIFO"}
+            "note": "mock: the infant workcell on mock devices (bench loop, 1 kHz); can402: the infant-can "
+                    "workcell against sim-can in another process (python-can-remote on 127.0.0.1) at period_s, "
+                    "the same machine and session; no SCHED_FIFO"}

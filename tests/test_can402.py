@@ -410,3 +410,85 @@ def test_recovery_enables_each_drive_at_where_it_is_now_not_at_its_old_target(ri
     rig.until(lambda: rig.b.state in (TeleopState.ALIGNING, TeleopState.FOLLOWING), 2000, "re-enabled")
     first = d.targets[n_before]
     assert abs(first - d.position()) < 50 < abs(first - old_target)
+
+
+# ----------------------------------------------------------------------------- remote buses, sim-can set-up
+@pytest.mark.parametrize("channel, ok", [
+    ("ws://127.0.0.1:54701/", True), ("ws://127.0.0.1:1", True), ("ws://127.0.0.1:65535/", True),
+    ("ws://127.0.0.1:0/", False), ("ws://127.0.0.1:65536/", False), ("ws://localhost:54701/", False),
+    ("ws://0.0.0.0:54701/", False), ("ws://10.1.2.3:54701/", False), ("wss://127.0.0.1:54701/", False),
+    ("ws://127.0.0.1:54701/can0", False), ("127.0.0.1:54701", False), ("ws://127.0.0.1.evil:1/", False),
+])
+def test_a_remote_bus_is_a_websocket_on_127_0_0_1_only(channel, ok):
+    data = _data()
+    data["can"]["buses"][2].update(interface="remote", channel=channel)
+    if ok:
+        wc = W.parse(data, "run.toml", base_dir=CONFIGS)
+        assert S.remote_port(wc.can.buses[2].channel) == int(channel.rstrip("/").rsplit(":", 1)[1])
+        return
+    with pytest.raises(W.ConfigError) as info:
+        W.parse(data, "run.toml", base_dir=CONFIGS)
+    e = info.value.errors
+    assert len(e) == 1 and e[0].path == "can.buses[2].channel" and "expected ws://127.0.0.1:PORT/" in e[0].message
+
+
+def test_sim_can_puts_drives_only_on_remote_or_vcan_buses():
+    from sim_backends.sim_can import SimCanServer, SimCanSetupError
+
+    data = _data()
+    for b, port in zip(data["can"]["buses"], (54701, 54702, 54703, 54704)):
+        b.update(interface="remote", channel=f"ws://127.0.0.1:{port}/")
+    assert SimCanServer(W.parse(data, "x.toml", base_dir=CONFIGS)).ports == {
+        "left-a": 54701, "left-b": 54702, "right-a": 54703, "right-b": 54704}
+    data["can"]["buses"][3].update(interface="socketcan", channel="vcan3")
+    assert "right-b" not in SimCanServer(W.parse(data, "x.toml", base_dir=CONFIGS)).ports
+    for iface, channel, phrase in (("socketcan", "can3", "never on a bus that may carry real drives"),
+                                   ("pcan", "PCAN_USBBUS1", "never on a bus that may carry real drives"),
+                                   ("virtual", "x", "a virtual bus exists in one process only")):
+        data["can"]["buses"][3].update(interface=iface, channel=channel)
+        with pytest.raises(SimCanSetupError) as info:
+            SimCanServer(W.parse(data, "x.toml", base_dir=CONFIGS))
+        assert info.value.path == "can.buses[3].interface" and "bus 'right-b'" in str(info.value)
+        assert phrase in str(info.value)
+
+
+def test_the_tpdo_budget_is_the_configured_number_of_syncs():
+    data = _data()
+    data["can"]["tpdo_missing_syncs"] = 6
+    data["teleop"] = {"master_timeout_s": 0.05, "slave_timeout_s": 0.05}   # the bridge's staleness later
+    rig = Rig(W.parse(data, "x.toml", base_dir=CONFIGS))
+    try:
+        _following(rig)
+        rig.net.drive("left-a", 2).inject("tpdo_loss")
+        k0 = rig.k
+        rig.until(lambda: rig.b.state is TeleopState.FAULT, 10, "FAULT")
+        assert rig.k - k0 == 7            # the SYNC of the injection cycle + 6 unanswered, read the next cycle
+        faults = [e for e in rig.b.events if e.level is Level.FAULT]
+        assert len(faults) == 1 and "node 2 on bus left-a (joint 2): no TPDO for 6 SYNCs" in faults[0].message
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("text, want", [
+    ("left-b:5:emcy", ("emcy", "left-b", 5, 0x2310, 0x03, None)),
+    ("left-b:5:emcy:0x4310:0x09@2.5", ("emcy", "left-b", 5, 0x4310, 0x09, 2.5)),
+    ("right-a:1:emcy:17168", ("emcy", "right-a", 1, 17168, 0x03, None)),
+    ("right-a:7:heartbeat_loss", ("heartbeat_loss", "right-a", 7, 0x2310, 0x03, None)),
+    ("left-a:3:clear@0", ("clear", "left-a", 3, 0x2310, 0x03, 0.0)),
+    ("kill@1", ("kill", None, None, 0x2310, 0x03, 1.0)),
+])
+def test_sim_can_injection_specs(text, want):
+    from sim_backends.sim_can import parse_can_injection
+
+    i = parse_can_injection(text)
+    assert (i.what, i.bus, i.node, i.code, i.register, i.at_s) == want
+
+
+@pytest.mark.parametrize("text", ["left-b:5", "left-b:x:emcy", "left-b:0:emcy", "left-b:128:emcy", "left-b:5:boom",
+                                  "left-b:5:tpdo_loss:1", "left-b:5:emcy:0x10000", "left-b:5:emcy:0:1",
+                                  "left-b:5:emcy:1:256", "left-b:5:emcy@-1", "left-b:5:emcy@nan", ":5:emcy", "kill:1"])
+def test_bad_sim_can_injection_specs_say_what_is_expected(text):
+    from sim_backends.sim_can import parse_can_injection
+
+    with pytest.raises(ValueError, match=r"expected|EMCY code"):
+        parse_can_injection(text)

@@ -181,8 +181,8 @@ class _Loop(RealClockLoop):
 
 # spec, what the fault event says, the time bound after the injection reached sim-can (s)
 WIRE_FAULTS = [
-    ("left-b:5:emcy:0x2310:0x03", "node 5 on bus left-b (joint 5): EMCY 0x2310 output current, error register "
-     "0x03 (generic, current)", 0.1),
+    ("left-b:5:emcy:0x4310:0x09", "node 5 on bus left-b (joint 5): EMCY 0x4310 temperature, error register "
+     "0x09 (generic, temperature)", 0.1),
     ("left-a:2:following_error", "node 2 on bus left-a (joint 2): EMCY 0x8611 following error", 0.1),
     ("left-b:6:bus_off", "bus left-b: bus-off (controller error frame)", 0.1),
     # the driver's budget (10 SYNCs) and the bridge's staleness watchdog (50 ms) are the same time
@@ -241,10 +241,39 @@ def _cli(tmp_path, *args, timeout=60) -> subprocess.CompletedProcess:
                           timeout=timeout, cwd=tmp_path, env=_env())
 
 
+def _listening(pid: int) -> list[tuple[str, int]]:
+    """(address, port) of the TCP sockets process ``pid`` listens on (IPv4 and IPv6)."""
+    inodes = set()
+    for fd in pathlib.Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table in ("tcp", "tcp6"):
+        for line in pathlib.Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:             # 0A: LISTEN
+                addr, port = f[1].split(":")
+                if table == "tcp":
+                    ip = socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr)[::-1])
+                else:
+                    raw = bytes.fromhex(addr)
+                    ip = socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+                out.append((ip, int(port, 16)))
+    return out
+
+
 def test_sim_can_stops_on_sigterm_and_writes_its_stats(tmp_path):
     cfg, ports = _workcell(tmp_path)
     sim = SimCan(tmp_path, cfg, "--inject", "right-a:4:tpdo_loss@0.5")
     sim.wait_for(lambda: "inject right-a:4:tpdo_loss@0.5 (scheduled @0.5 s" in sim.stderr, 10, "the scheduled injection")
+    # every port sim-can listens on is bound to 127.0.0.1, nothing else (Linux: /proc/net/tcp{,6})
+    listening = _listening(sim.proc.pid)
+    assert sorted(port for _, port in listening) == sorted(ports), listening
+    assert {addr for addr, _ in listening} == {"127.0.0.1"}, listening
     rc, stats = sim.close()
     assert rc == 0
     assert "sim-can: SIGTERM received: stopping (connections closed, buses shut down)" in sim.stderr
