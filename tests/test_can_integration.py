@@ -225,8 +225,10 @@ def test_faults_injected_in_sim_can_are_caught_held_and_recovered_on_enable(tmp_
         sim.inject("kill")
         assert loop.run(2.0, lambda b: b.state is TeleopState.FAULT)
         faults = [e for e in loop.b.events[n0:] if e.level == "fault"]
-        assert len(faults) == 1 and "receive failed" in faults[0].message and "is lost" in faults[0].message, \
-            [e.message for e in faults]
+        # the next read finds the websocket closed ("receive failed ... is lost"), or, when the kill
+        # falls between a read and a write, that write fails first
+        assert len(faults) == 1 and ("receive failed" in faults[0].message and "is lost" in faults[0].message
+                                     or "send failed" in faults[0].message), [e.message for e in faults]
         assert sim.proc.wait(10) == 9
     finally:
         if loop is not None:
