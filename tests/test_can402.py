@@ -492,3 +492,24 @@ def test_bad_sim_can_injection_specs_say_what_is_expected(text):
 
     with pytest.raises(ValueError, match=r"expected|EMCY code"):
         parse_can_injection(text)
+
+
+def test_a_bus_whose_receive_fails_is_a_fault_naming_it_and_enable_does_not_hide_it(rig):
+    """A remote bus's websocket that closed (the receive raises): FAULT naming the bus and why,
+    quick-stop to every drive; enable does not recover it (not_ready says to restart)."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    link = dev.links["left-b"]
+
+    def closed(timeout=None):
+        raise ConnectionResetError(104, "Connection reset by peer")
+    link.bus.recv = closed
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    faults = [e for e in rig.b.events if e.level is Level.FAULT]
+    assert len(faults) == 1 and "bus left-b: receive failed: ConnectionResetError" in faults[0].message
+    assert "is lost; restart the bridge" in faults[0].message
+    assert all(ax.controlword == P.CW_QUICK_STOP for ax in dev.axes)
+    rig.b.enable()
+    rig.cycle(200)
+    assert rig.b.state is not TeleopState.FOLLOWING
+    assert "bus left-b: receive failed" in dev.not_ready(0.0, 0.05)
