@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import signal
 import socket
 import subprocess
 import sys
@@ -110,13 +109,9 @@ class SimCanProcess:
         self.proc.stdin.flush()
 
     def stop(self) -> dict:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        from .bench_zenoh import stop_process
+
+        stop_process(self.proc)
         try:
             self.proc.stdin.close()
         except (BrokenPipeError, OSError):
@@ -171,13 +166,18 @@ def _sync_to_tpdo(devs, seconds: float, period_s: float) -> list[float]:
             out.append(time.perf_counter() - t)
         for d in devs:
             d.read(time.monotonic())
-        nxt += period_s
-        delay = nxt - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        else:
-            nxt = time.monotonic()
+        nxt = _pace(nxt, period_s)
     return out
+
+
+def _pace(nxt: float, period_s: float) -> float:
+    """Sleep until ``nxt + period_s`` (absolute, monotonic); the next deadline (now, if late)."""
+    nxt += period_s
+    delay = nxt - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+        return nxt
+    return time.monotonic()
 
 
 def _driver_cycles(devs, seconds: float, period_s: float, pump=None) -> dict:
@@ -205,12 +205,7 @@ def _driver_cycles(devs, seconds: float, period_s: float, pump=None) -> dict:
         faults.update(d.fault_reason for d in devs if d.fault_reason)
         if pump is not None:
             pump(now)
-        nxt += period_s
-        delay = nxt - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        else:
-            nxt = time.monotonic()
+        nxt = _pace(nxt, period_s)
     return {"cycles": len(both), "read_us": _pct(reads), "write_us": _pct(writes), "read_and_write_us": _pct(both),
             "faults": sorted(faults)}
 

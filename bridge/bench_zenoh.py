@@ -71,14 +71,21 @@ class _Fake:
             time.sleep(0.01)
 
     def stop(self) -> dict:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
         return json.loads(self.stats_path.read_text()) if self.stats_path.exists() else {}
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> int:
+    """SIGTERM to a serving subprocess (sim-dvrk, sim-can), SIGKILL if it is not gone within
+    ``timeout`` s; its exit status."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
 
 
 def _run_bridge(cfg: pathlib.Path, seconds: float, realtime: bool):

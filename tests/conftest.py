@@ -85,3 +85,22 @@ class RealClockLoop:
 
     def close(self):
         self.b.shutdown()
+
+
+def wait_for_process(proc, pred, timeout: float, what: str, log, name: str, poll: float = 0.002):
+    """``pred()``'s first true value, polled; the test fails, with the end of ``log()`` (the
+    process's stderr), if process ``proc`` (called ``name``) exits first or ``timeout`` s pass."""
+    import time
+
+    import pytest
+
+    t_end = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value:
+            return value
+        if proc.poll() is not None:
+            pytest.fail(f"{name} exited ({proc.returncode}) before {what}:\n{log()}")
+        if time.monotonic() > t_end:
+            pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{log()[-3000:]}")
+        time.sleep(poll)

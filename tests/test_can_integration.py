@@ -3,16 +3,16 @@ python-can-remote websockets on 127.0.0.1: the infant peg transfer end to end on
 faults injected in the sim-can process and caught by the bridge, and sim-can's errors and exit.
 
 Timing on these shared 2-core VMs (the bridge, sim-can and the test compete for two cores with
-other jobs): the runs use a 5 ms period (the longest the can402 driver serves; 2 ms, the shipped
-file's, was not tried here end to end), 50 ms watchdogs (the schema's cap), a TPDO budget of 10
-SYNCs (50 ms; 3 on a real bus) and 100 ms drive heartbeat timeouts. In trials at 5 ms, with 3
-SYNCs a TPDO round arrived three or more cycles late a few times in 2000 cycles (once 12
-cycles, 60 ms: the whole sim-can process held up), which the default budget rightly calls a
-FAULT. No SCHED_FIFO: a FIFO bridge pinned to a CPU would starve sim-can's threads on that CPU."""
+other jobs, load 4-5): the runs use a 5 ms period (the longest the can402 driver serves; at the
+shipped file's 2 ms `bench loop --driver can402` overran 21 % of its cycles and faulted), 50 ms
+watchdogs (the schema's cap), a TPDO budget of 10 SYNCs (50 ms; 3 on a real bus), 100 ms drive
+heartbeat timeouts and no velocity PDO (14 frames fewer per cycle). In trials at 5 ms a TPDO
+round arrived three or more cycles late a few times in 2000 cycles (once 12 cycles, 60 ms),
+which the default budget of 3 rightly calls a FAULT. No SCHED_FIFO: a FIFO bridge pinned to a
+CPU would starve sim-can's threads on that CPU."""
 import json
 import os
 import pathlib
-import signal
 import socket
 import subprocess
 import sys
@@ -25,96 +25,41 @@ pytest.importorskip("can_remote")
 
 from bridge import assemble as A  # noqa: E402
 from bridge import workcell as W  # noqa: E402
+from bridge.bench_can import SimCanProcess, free_ports, workcell_text  # noqa: E402
 from bridge.teleop import TeleopState  # noqa: E402
-from conftest import RealClockLoop, shipped_variant  # noqa: E402
+from conftest import RealClockLoop, shipped_variant, wait_for_process  # noqa: E402
 from drivers.can402 import protocol as P  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-START_TIMEOUT_S = 60.0
-SHIPPED_PORTS = (54701, 54702, 54703, 54704)
-LOOSE = {"period_s = 0.002                # 500 Hz: see the bus load above":
-         "period_s = 0.005\noverrun_fault_count = 100",
-         "master_timeout_s = 0.006        # 3 periods": "master_timeout_s = 0.05",
-         "slave_timeout_s = 0.006": "slave_timeout_s = 0.05",
-         "sdo_timeout_s = 0.5": "sdo_timeout_s = 0.5\ntpdo_missing_syncs = 10",
-         "heartbeat_timeout_s = 0.03": "heartbeat_timeout_s = 0.1",
-         "velocity_pdo = true": "velocity_pdo = false"}
-PLAIN_REAL_CLOCK = "\n[loop.realtime]\nfreeze_gc = true\n"
+# the bench's workcell (bench_can.LOOSE: 5 ms, 50 ms watchdogs, 10 SYNCs, 100 ms heartbeats) with
+# the velocity PDO off: 14 frames fewer per cycle through sim-can
+SLOWER = {"velocity_pdo = true": "velocity_pdo = false"}
 ONE_TRANSFER = {"transfers = 3": "transfers = 1"}
 
 
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def _workcell(tmp_path, extra=None, ports=None) -> tuple[pathlib.Path, list[int]]:
-    ports = ports or _free_ports(4)
-    moved = {f"ws://127.0.0.1:{old}/": f"ws://127.0.0.1:{new}/" for old, new in zip(SHIPPED_PORTS, ports)}
-    return shipped_variant(tmp_path, "infant-can", {**LOOSE, **moved, **(extra or {})}, append=PLAIN_REAL_CLOCK), ports
+def _workcell(folder, extra=None, ports=None) -> tuple[pathlib.Path, list[int]]:
+    ports = ports or free_ports(4)
+    path = folder / "infant-can-variant.toml"
+    path.write_text(workcell_text(ports, 0.005, {**SLOWER, **(extra or {})}))
+    return path, ports
 
 
 def _env() -> dict:
     return dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]))
 
 
-class SimCan:
-    """`teleop-bridge sim-can` in a subprocess: stderr to a file, injections through its stdin."""
+class SimCan(SimCanProcess):
+    """`teleop-bridge sim-can` in a subprocess (stderr to a file, injections through its stdin)."""
 
     def __init__(self, tmp_path, cfg, *extra: str):
-        self.stats_path = tmp_path / "sim-can-stats.json"
-        self.err_path = tmp_path / "sim-can-stderr.txt"
-        with self.err_path.open("w") as err:
-            self.proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim-can", "--config", str(cfg),
-                                          "--stats", str(self.stats_path), *extra],
-                                         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err, cwd=tmp_path,
-                                         env=_env())
-        try:
-            self.wait_for(lambda: "sim-can: serving " in self.stderr, START_TIMEOUT_S, "the 'serving' line")
-        except BaseException:
-            self.close()
-            raise
-
-    @property
-    def stderr(self) -> str:
-        return self.err_path.read_text()
+        super().__init__(cfg, tmp_path, *extra)
 
     def wait_for(self, pred, timeout: float, what: str):
-        t_end = time.monotonic() + timeout
-        while not pred():
-            if self.proc.poll() is not None:
-                pytest.fail(f"sim-can exited ({self.proc.returncode}) before {what}:\n{self.stderr}")
-            if time.monotonic() > t_end:
-                pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{self.stderr[-3000:]}")
-            time.sleep(0.005)
-
-    def inject(self, spec: str) -> None:
-        self.proc.stdin.write(f"{spec}\n".encode())
-        self.proc.stdin.flush()
+        return wait_for_process(self.proc, pred, timeout, what, lambda: self.stderr, "sim-can")
 
     def close(self) -> tuple[int, dict]:
         """SIGTERM, then the exit status and the stats."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if self.proc.stdin:
-            try:
-                self.proc.stdin.close()
-            except BrokenPipeError:
-                pass
-        stats = json.loads(self.stats_path.read_text()) if self.stats_path.exists() else {}
+        stats = self.stop()
         return self.proc.returncode, stats
 
 
@@ -271,7 +216,8 @@ def _listening(pid: int) -> list[tuple[str, int]]:
 def test_sim_can_stops_on_sigterm_and_writes_its_stats(tmp_path):
     cfg, ports = _workcell(tmp_path)
     sim = SimCan(tmp_path, cfg, "--inject", "right-a:4:tpdo_loss@0.5")
-    sim.wait_for(lambda: "inject right-a:4:tpdo_loss@0.5 (scheduled @0.5 s" in sim.stderr, 10, "the scheduled injection")
+    sim.wait_for(lambda: "inject right-a:4:tpdo_loss@0.5 (scheduled @0.5 s" in sim.stderr, 10,
+                 "the scheduled injection")
     # every port sim-can listens on is bound to 127.0.0.1, nothing else (Linux: /proc/net/tcp{,6})
     listening = _listening(sim.proc.pid)
     assert sorted(port for _, port in listening) == sorted(ports), listening

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from bridge import cli
-from conftest import shipped_variant
+from conftest import shipped_variant, wait_for_process
 from drivers.crtk_zenoh import cdr
 from sim_backends.fake_dvrk import CrtkState, Injection, JointStateTemplate, parse_injection
 
@@ -91,16 +91,7 @@ class Fake:
         return self.err_path.read_text()
 
     def wait_for(self, pred, timeout: float, what: str, poll: float = 0.002):
-        t_end = time.monotonic() + timeout
-        while True:
-            value = pred()
-            if value:
-                return value
-            if self.proc.poll() is not None:
-                pytest.fail(f"sim-dvrk exited ({self.proc.returncode}) before {what}:\n{self.stderr}")
-            if time.monotonic() > t_end:
-                pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{self.stderr[-3000:]}")
-            time.sleep(poll)
+        return wait_for_process(self.proc, pred, timeout, what, lambda: self.stderr, "sim-dvrk", poll)
 
     def sub(self, key: str, depth: int = 4096):
         if key not in self._subs:
