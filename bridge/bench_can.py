@@ -40,7 +40,8 @@ SHIPPED_PORTS = (54701, 54702, 54703, 54704)
 # loaded VM needs them).
 PERIOD_S = 0.005
 POLL_S = 50e-6                  # sync_to_tpdo: the sleep between empty polls (the figures' resolution)
-LOOSE = {"period_s = 0.002                # 500 Hz: see the bus load above": "period_s = {T}\noverrun_fault_count = 100",
+LOOSE = {"period_s = 0.002                # 500 Hz: see the bus load above":
+         "period_s = {T}\noverrun_fault_count = 100",
          "master_timeout_s = 0.006        # 3 periods": "master_timeout_s = 0.05",
          "slave_timeout_s = 0.006": "slave_timeout_s = 0.05",
          "sdo_timeout_s = 0.5": "sdo_timeout_s = 0.5\ntpdo_missing_syncs = 10",

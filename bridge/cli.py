@@ -492,9 +492,8 @@ def _sim_can(args) -> int:
         print(f"teleop-bridge: sim-can needs python-can-remote (pip install python-can-remote): {exc}",
               file=sys.stderr)
         return EXIT_CONFIG
-    except (SimCanSetupError, OSError) as exc:   # a port in use; a vcan interface that is not there
-        where = getattr(exc, "path", "can.buses")
-        print(f"teleop-bridge: configuration error: {args.config}: {where}: {exc}", file=sys.stderr)
+    except SimCanSetupError as exc:   # a port in use; a vcan interface that is not there
+        print(f"teleop-bridge: configuration error: {args.config}: {exc.path}: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     stdin = _stdin_lines(server.submit)
     try:

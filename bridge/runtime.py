@@ -65,9 +65,10 @@ class Runner:
     def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
             progress_every_s: float = 0.5, enable: bool = True,
             should_stop: Callable[[], object] | None = None):
-        """Start the devices, enable (unless ``enable`` is False or a device did not start), loop for ``duration`` s or
-        until ``should_stop()`` is true (checked before each cycle; a string it returns is the
-        reason, e.g. ``"SIGTERM"``, kept in ``stop_reason`` and in a ``stop_requested`` event).
+        """Start the devices, enable (unless ``enable`` is False or a device did not start: the
+        bridge is then in FAULT), loop for ``duration`` s or until ``should_stop()`` is true
+        (checked before each cycle; a string it returns is the reason, e.g. ``"SIGTERM"``, kept
+        in ``stop_reason`` and in a ``stop_requested`` event).
         Then hold (every slave its current setpoint again, every master zero force), shut the
         devices down (``Bridge.shutdown``: zero force, disable, deactivate, shut down; then a
         ``shutdown`` event, the run's last), and restore the real-time settings. Returns the

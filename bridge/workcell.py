@@ -977,8 +977,9 @@ def check(wc: Workcell) -> list[Issue]:
 
 def _check_can(wc: Workcell, kin_models: dict, err) -> None:
     """can402 robots: a [can] section, known buses, a ``remote`` bus's channel on 127.0.0.1, one
-    robot per bus (its SYNC producer), node ids unique on a bus, one axis per joint (``lead_m`` exactly on the prismatic ones), and every
-    bus's load at the loop period within ``can402.BUS_LOAD_LIMIT`` (worst-case bit stuffing)."""
+    robot per bus (its SYNC producer), node ids unique on a bus, one axis per joint (``lead_m``
+    exactly on the prismatic ones), and every bus's load at the loop period within
+    ``can402.BUS_LOAD_LIMIT`` (worst-case bit stuffing)."""
     from controllers.kinematics import joint_types
 
     can_robots = [(i, r) for i, r in enumerate(wc.robots) if r.device.driver == "can402"]

@@ -410,7 +410,7 @@ class SimCanNetwork:
             wait = HEARTBEAT_IDLE_S
             for d in drives:
                 period = d.od[(P.HEARTBEAT_PRODUCER, 0)] * 1e-3
-                if period:
+                if period and "heartbeat_loss" not in d.injected:
                     wait = min(wait, 0.0 if d.hb_t is None else d.hb_t + period - now)
             try:
                 m = recv(timeout=max(wait, 0.0))
@@ -595,7 +595,11 @@ class SimCanServer:
                     raise SimCanSetupError(f"can.buses[{j}].channel", f"bus {b.name!r}: cannot listen on "
                                            f"127.0.0.1:{port}: {exc.strerror or exc}") from None
                 self.servers[b.name] = srv
-            self.net = network_for(self.wc, bandwidth_hz=self._bandwidth, buses=self._override)
+            try:
+                self.net = network_for(self.wc, bandwidth_hz=self._bandwidth, buses=self._override)
+            except Exception as exc:      # a vcan interface that is not there (OSError, can.CanError)
+                raise SimCanSetupError("can.buses", f"cannot open the drives' buses: {type(exc).__name__}: "
+                                       f"{exc}") from None
         except BaseException:
             self.close()
             raise

@@ -251,8 +251,9 @@ def test_sim_can_errors_are_one_line_with_an_exit_status(tmp_path):
         f"127.0.0.1:{ports[1]}: Address already in use")
     # a virtual bus cannot be shared with another process: exit 3
     (tmp_path / "virtual").mkdir()
-    virt, _ = _workcell(tmp_path / "virtual", {'interface = "remote"            # sim-can on this machine; the lab: "socketcan"\n'
-                                   f'channel = "ws://127.0.0.1:{54701}/"': 'interface = "virtual"\nchannel = "x"'},
+    first_bus = ('interface = "remote"            # sim-can on this machine; the lab: "socketcan"\n'
+                 'channel = "ws://127.0.0.1:54701/"')
+    virt, _ = _workcell(tmp_path / "virtual", {first_bus: 'interface = "virtual"\nchannel = "x"'},
                         ports=[54701, *ports[1:]])
     p = _cli(tmp_path, "sim-can", "--config", str(virt), "--duration", "1")
     assert p.returncode == 3 and "can.buses[0].interface: bus 'left-a': a virtual bus exists in one process only" \

@@ -24,10 +24,14 @@ Faults, latched until an explicit enable: a heartbeat missing beyond its axis's 
 that says the node left operational, an EMCY (code and error register decoded), a statusword
 that leaves OPERATION ENABLED or shows the following-error bit, no TPDO from an axis for
 ``can.tpdo_missing_syncs`` SYNCs (default 3), a failed send, a bus-off or error-passive error
-frame, a ``remote`` bus whose connection closed (receive failed). The snapshot then reports FAULT with the node and the reason in ``status`` (the bridge's watchdog faults the
-same cycle), every axis gets quick-stop (0x02) and its last target (nothing that moves). ``enable``
-clears the latch and walks every axis again (fault reset 0x80 on a rising edge, then the walk),
-cycle by cycle; ``not_ready`` says which node is not there yet.
+frame, a ``remote`` bus whose connection closed (receive failed). The snapshot then reports
+FAULT with the node and the reason in ``status`` (the bridge's watchdog faults the same cycle),
+every axis gets quick-stop (0x02) and its last target (nothing that moves). ``enable`` clears
+the latch and walks every axis again (fault reset 0x80 on a rising edge, then the walk), cycle
+by cycle; ``not_ready`` says which node is not there yet (a lost ``remote`` bus: restart).
+
+A ``remote`` bus (python-can-remote, a websocket to ``teleop-bridge sim-can`` on 127.0.0.1) is
+opened with a bounded wait (``REMOTE_OPEN_TIMEOUT_S``) and closed within a second.
 
 Bad frames are counted by reason (``bad``) and reported once per burst, and never become a
 joint reading: an unknown COB-ID, a wrong DLC, a TPDO whose statusword is no 402 state or whose
