@@ -3,9 +3,11 @@
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
-  teleop-bridge bench controller|loop|soak|zenoh
+  teleop-bridge bench controller|loop|soak|zenoh|can [--driver mock|crtk_zenoh|can402]
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
+  teleop-bridge sim-can --config FILE [--bandwidth-hz HZ] [--duration S] [--inject SPEC ...]
+                        [--stats FILE.json]   (simulated CAN drives over python-can-remote)
 
 SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
 a second one exits at once (128 + the signal number) after zeroing the masters.
@@ -137,6 +139,10 @@ _ros_period_arg = _float_arg("the fake dVRK's ROS period in s, in (0, 1]", "expe
                              "expected seconds in (0, 1]", lambda v: 0.0 < v <= 1.0)
 
 
+_bandwidth_arg = _float_arg("a servo bandwidth in Hz, in (0, 1000]", "expected a bandwidth in Hz",
+                            "expected a bandwidth in (0, 1000] Hz", lambda v: 0.0 < v <= 1000.0)
+
+
 def _endpoint_arg(text: str) -> str:
     """argparse type: an explicit zenoh endpoint, e.g. tcp/127.0.0.1:7447."""
     import re
@@ -146,14 +152,22 @@ def _endpoint_arg(text: str) -> str:
     return text
 
 
-def _inject_arg(text: str):
-    """argparse type: a fault injection SPEC of sim-dvrk (sim_backends.fake_dvrk.parse_injection)."""
-    from sim_backends.fake_dvrk import parse_injection
+def _spec_arg(module: str, parser: str):
+    """argparse type: a fault injection SPEC, parsed by ``module.parser`` (imported when used)."""
 
-    try:
-        return parse_injection(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    def parse(text: str):
+        import importlib
+
+        try:
+            return getattr(importlib.import_module(module), parser)(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return parse
+
+
+_inject_arg = _spec_arg("sim_backends.fake_dvrk", "parse_injection")          # sim-dvrk --inject
+_can_inject_arg = _spec_arg("sim_backends.sim_can", "parse_can_injection")    # sim-can --inject
 
 
 def _writable_dir(flag: str, path, what: str = "folder") -> pathlib.Path:
@@ -350,14 +364,16 @@ def workcell_table(wc, source) -> str:
 
 
 class _StopOnSignal:
-    """SIGTERM and SIGINT for sim-dvrk: the first stops the loop (its name is returned by the
-    instance, the loop's ``should_stop``), a second exits at once with 128 + its number."""
+    """SIGTERM and SIGINT for sim-dvrk and sim-can: the first stops the loop (its name is returned
+    by the instance, the loop's ``should_stop``), a second exits at once with 128 + its number.
+    ``prog`` and ``stopping`` (what the stop does) are for the line on stderr."""
 
-    def __init__(self):
+    def __init__(self, prog: str = "sim-dvrk", stopping: str = "tokens undeclared, session closed"):
         import signal
 
         self.signals = (signal.SIGTERM, signal.SIGINT)
         self.reason: str | None = None
+        self.prog, self.stopping = prog, stopping
         self._previous: dict = {}
 
     def __call__(self) -> str | None:
@@ -383,10 +399,10 @@ class _StopOnSignal:
         name = signal.Signals(signum).name
         if self.reason is None:
             self.reason = name
-            os.write(2, f"sim-dvrk: {name} received: stopping (tokens undeclared, session closed); a second "
+            os.write(2, f"{self.prog}: {name} received: stopping ({self.stopping}); a second "
                         f"signal exits at once\n".encode())
             return
-        os.write(2, f"sim-dvrk: second signal ({name}): exiting at once with status {128 + signum}\n".encode())
+        os.write(2, f"{self.prog}: second signal ({name}): exiting at once with status {128 + signum}\n".encode())
         os._exit(128 + signum)
 
 
@@ -445,6 +461,80 @@ def _sim_dvrk(args) -> int:
     return EXIT_OK
 
 
+def _sim_can(args) -> int:
+    from . import workcell as W
+
+    try:
+        stats_path = _writable_file("--stats", args.stats) if args.stats else None
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        wc = W.load(args.config)
+        from sim_backends.sim_can import SimCanServer, SimCanSetupError
+
+        server = SimCanServer(wc, bandwidth_hz=args.bandwidth_hz)
+    except W.ConfigError as exc:
+        print(_config_errors(exc), file=sys.stderr)
+        return EXIT_CONFIG
+    except SimCanSetupError as exc:
+        print(f"teleop-bridge: configuration error: {args.config}: {exc.path}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    for inj in args.inject:
+        try:
+            server.check_injection(inj)
+        except ValueError as exc:
+            print(f"teleop-bridge: --inject {inj.text}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        server.open()
+    except ImportError as exc:
+        print(f"teleop-bridge: sim-can needs python-can-remote (pip install python-can-remote): {exc}",
+              file=sys.stderr)
+        return EXIT_CONFIG
+    except SimCanSetupError as exc:   # a port in use; a vcan interface that is not there
+        print(f"teleop-bridge: configuration error: {args.config}: {exc.path}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    stdin = _stdin_lines(server.submit)
+    try:
+        with _StopOnSignal("sim-can", "connections closed, buses shut down") as stop:
+            server.serve(duration=args.duration, should_stop=stop, injections=args.inject)
+        stats = server.stats()
+    finally:
+        server.close()
+        if stdin is not None:
+            stdin.join(0.0)
+    drives = stats.get("drives", {})
+    states = sorted({d["state"] for d in drives.values()})
+    print(f"sim-can: stopped{' by ' + server.stop_reason if server.stop_reason else ''} after "
+          f"{server.elapsed_s:.1f} s, {stats.get('frames', 0)} frames, {len(drives)} drives "
+          f"({', '.join(states)}); connections closed", file=sys.stderr)
+    if stats_path is not None:
+        stats_path.write_text(json.dumps(stats))
+        print(f"sim-can: stats: {stats_path}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _stdin_lines(handle):
+    """A daemon thread passing each line of standard input to ``handle`` (sim-can's run-time
+    injections), or None when stdin is closed or not there."""
+    import threading
+
+    if sys.stdin is None or sys.stdin.closed:
+        return None
+
+    def run():
+        try:
+            for line in sys.stdin:
+                if line.strip():
+                    handle(line.strip())
+        except (OSError, ValueError):   # stdin closed under us
+            pass
+    th = threading.Thread(target=run, name="sim-can-stdin", daemon=True)
+    th.start()
+    return th
+
+
 def _bench(args) -> int:
     from . import bench
 
@@ -456,6 +546,14 @@ def _bench(args) -> int:
         from .bench_zenoh import zenoh
 
         out = zenoh(seconds=args.seconds)
+    elif args.what == "can":
+        from .bench_can import can
+
+        out = can(seconds=args.seconds)
+    elif args.driver == "can402":
+        from .bench_can import loop_can402
+
+        out = loop_can402(seconds=args.seconds)
     elif args.driver == "crtk_zenoh":
         from .bench_zenoh import loop_crtk_zenoh
 
@@ -488,12 +586,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file")
     c.set_defaults(func=_check_config)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh"])
-    b.add_argument("--driver", choices=["mock", "crtk_zenoh"], default="mock",
-                   help="loop: mock devices (default), or crtk_zenoh against sim-dvrk in another process "
-                        "(reported next to the mock run)")
+    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "can"])
+    b.add_argument("--driver", choices=["mock", "crtk_zenoh", "can402"], default="mock",
+                   help="loop: mock devices (default), crtk_zenoh against sim-dvrk or can402 against sim-can in "
+                        "another process (reported next to the mock run)")
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
-    b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
+    b.add_argument("--seconds", type=_seconds_arg, default=10.0,
+                   help="loop, zenoh: seconds per run; can: seconds per measurement (default 10)")
     b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")
     b.set_defaults(func=_bench)
     f = sub.add_parser("sim-dvrk", help="a fake dVRK: serve the workcell's crtk_zenoh robots and masters over zenoh")
@@ -516,6 +615,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "kill, each with an optional @SECONDS after start")
     f.add_argument("--stats", help="write counters and the latency probe as JSON here at exit")
     f.set_defaults(func=_sim_dvrk)
+    g = sub.add_parser("sim-can", help="simulated CiA 402 drives: serve the workcell's can402 buses to a bridge "
+                       "in another process (python-can-remote on 127.0.0.1)")
+    g.add_argument("--config", required=True, help="workcell file with can402 robots whose buses are interface "
+                   "\"remote\", channel \"ws://127.0.0.1:PORT/\" (e.g. deploy/configs/infant-can.toml)")
+    g.add_argument("--bandwidth-hz", type=_bandwidth_arg, help="the drives' servo bandwidth in Hz (default: the "
+                   "workcell's [sim] servo_bandwidth_hz)")
+    g.add_argument("--duration", type=_seconds_arg, help="seconds to serve (default: until SIGTERM/SIGINT)")
+    g.add_argument("--inject", type=_can_inject_arg, action="append", default=[], metavar="SPEC",
+                   help="fault injection, repeatable (also at run time, one SPEC a line on stdin): "
+                        "BUS:NODE:emcy[:CODE[:REGISTER]], BUS:NODE:following_error, BUS:NODE:following_error_bit, "
+                        "BUS:NODE:leave_enabled, BUS:NODE:heartbeat_loss, BUS:NODE:tpdo_loss, BUS:NODE:bus_off, "
+                        "BUS:NODE:clear, kill, each with an optional @SECONDS after start")
+    g.add_argument("--stats", help="write the counters (per bus and drive) and the injections as JSON here at exit")
+    g.set_defaults(func=_sim_can)
     return p
 
 
