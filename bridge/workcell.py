@@ -765,6 +765,18 @@ def check(wc: Workcell) -> list[Issue]:
             if names.index(n) != i:
                 err(f"{key}[{i}].name", f"another {label} is already called {n!r}", n)
     T = wc.loop.period_s
+    # --- real hardware runs on the real clock: simulated time would send it setpoints as fast as
+    # the CPU goes, each computed for a period that did not pass
+    if not wc.realtime:
+        for key, items in (("robots", wc.robots), ("masters", wc.masters)):
+            for i, it in enumerate(items):
+                if not type(it.device).simulated:
+                    err("realtime", f"driver {it.device.driver!r} of {key}[{i}] ({it.name}) talks to devices "
+                        f"on the real clock: set realtime = true (or run --realtime)", wc.realtime)
+                    break
+            else:
+                continue
+            break
     # --- periods the drivers serve
     for key, items in (("robots", wc.robots), ("masters", wc.masters)):
         for i, it in enumerate(items):

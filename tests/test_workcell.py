@@ -559,3 +559,16 @@ def test_at_the_longest_period_the_simulated_drivers_serve_the_infant_fixtures_h
     assert max(c["max_violation_mm"] for c in s["constraints"].values()) <= 0.05
     with pytest.raises(W.ConfigError, match="expected a period in"):
         W.load(W.shipped("infant-peg-transfer"), {**ov, "loop.period_s": 2 * T})
+
+
+@pytest.mark.parametrize("name, line", [("dvrk-zenoh", "realtime = true\n"),
+                                        ("infant-can", "realtime = true                 # drives (real or sim-can's) run on the real clock\n")])
+def test_real_hardware_is_refused_on_the_simulated_clock(tmp_path, capsys, name, line):
+    """Simulated time runs as fast as the CPU: real drives or a dVRK would get setpoints computed for
+    periods that did not pass. A workcell with a real-device driver must say realtime = true."""
+    path = shipped_variant(tmp_path, name, {line: "realtime = false\n"})
+    assert cli.main(["check-config", str(path)]) == cli.EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "realtime: driver " in err and "set realtime = true (or run --realtime)" in err
+    assert err.count("set realtime = true") == 1          # one line for the file, not one per device
+    assert W.load(path, {"realtime": True}).realtime      # the flag's override makes it valid
