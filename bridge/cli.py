@@ -2,6 +2,10 @@
 
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
+  teleop-bridge serve --config FILE [--out DIR] [--log-format text|json] [--console]
+                      (the systemd service: real clock, until signalled, starts DISABLED)
+  teleop-bridge operator enable|disable --name NAME --as OPERATOR [--connect ENDPOINT]
+                      [--zenoh-config FILE] [--reason TEXT]   (ask a serving bridge, over zenoh)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge bench controller|loop|soak|zenoh
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
@@ -288,6 +292,38 @@ def _run(args) -> int:
     return EXIT_OK
 
 
+def _serve(args) -> int:
+    from .service import serve
+
+    return serve(args.config, args.out, args.log_format, args.console, _config_errors)
+
+
+def _operator(args) -> int:
+    import zenoh
+
+    from .operator import send
+
+    cfg = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+    cfg.insert_json5("mode", json.dumps("client" if args.connect else "peer"))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    if args.connect:
+        cfg.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    try:
+        session = zenoh.open(cfg)
+    except Exception as exc:
+        print(f"teleop-bridge: operator: cannot open the zenoh session: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        answer = send(session, args.name, args.command, getattr(args, "as"), args.reason, args.timeout)
+    finally:
+        session.close()
+    if answer.get("ok"):
+        print(f"{args.name}: {args.command} requested by {getattr(args, 'as')} (state was {answer['state']})")
+        return EXIT_OK
+    print(f"teleop-bridge: operator: {args.name}: {args.command} refused: {answer.get('error')}", file=sys.stderr)
+    return EXIT_FAULT
+
+
 def _check_config(args) -> int:
     from . import assemble as A
     from . import workcell as W
@@ -484,6 +520,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="runs", help="folder for run outputs (default: runs/)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_run)
+    sv = sub.add_parser("serve", help="the bridge as a service: real clock, until SIGTERM/SIGINT, starts DISABLED "
+                        "(deploy/teleop-bridge.service)")
+    sv.add_argument("--config", required=True, help="workcell file (/etc/teleop-bridge/bridge.toml in the service)")
+    sv.add_argument("--out", help="folder for each start's outputs (default: $STATE_DIRECTORY, else runs/)")
+    sv.add_argument("--log-format", choices=["text", "json"], default="text",
+                    help="log lines on stdout: text (default) or json, one object per line")
+    sv.add_argument("--console", action="store_true", help="operator commands (enable, disable) on standard input")
+    sv.set_defaults(func=_serve)
+    op = sub.add_parser("operator", help="ask a serving bridge to enable or disable teleoperation (zenoh)")
+    op.add_argument("command", choices=["enable", "disable"])
+    op.add_argument("--name", required=True, help="the bridge's workcell name (teleop_bridge/NAME/operator/...)")
+    op.add_argument("--as", required=True, metavar="OPERATOR", help="who asks (written in the bridge's event log)")
+    op.add_argument("--connect", type=_endpoint_arg, help="zenoh endpoint of the router or the bridge")
+    op.add_argument("--zenoh-config", help="zenoh JSON5 configuration (user/password, TLS) applied first")
+    op.add_argument("--reason", help="a short text for the event log")
+    op.add_argument("--timeout", type=_seconds_arg, default=5.0, help="seconds to wait for the answer")
+    op.set_defaults(func=_operator)
     c = sub.add_parser("check-config", help="validate a configuration file")
     c.add_argument("file")
     c.set_defaults(func=_check_config)

@@ -22,11 +22,15 @@ __all__ = ["EventFileWriter"]
 
 
 class EventFileWriter:
-    """Writes events to ``file`` (an open text file, which the writer then owns and closes) from
-    its own thread. ``encode(event)`` gives the JSON-able dict (default ``event.as_dict()``)."""
+    """Writes events to ``file`` (an open text file, which the writer then owns and closes, unless
+    ``owns_file`` is False: stdout) from its own thread. ``encode(event)`` gives the JSON-able dict
+    (default ``event.as_dict()``); ``line(event)``, if given, the whole line instead (with its
+    newline; ``bridge.logs``' text and JSON log lines)."""
 
     def __init__(self, file, capacity: int = 100_000, interval_s: float = 0.05,
-                 encode: Callable[[object], dict] | None = None, batch: int = 256):
+                 encode: Callable[[object], dict] | None = None, batch: int = 256,
+                 line: Callable[[object], str] | None = None, owns_file: bool = True,
+                 name: str = "events.jsonl writer"):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.file = file
@@ -34,6 +38,8 @@ class EventFileWriter:
         self.interval_s = float(interval_s)
         self.batch = int(batch)
         self._encode = encode or (lambda ev: ev.as_dict())
+        self._line = line or (lambda ev: json.dumps(self._encode(ev)) + "\n")
+        self.owns_file = owns_file
         self._queue: collections.deque = collections.deque()
         self._stop = threading.Event()
         self.dropped = 0          # events that found the queue full (the loop never waits)
@@ -41,7 +47,7 @@ class EventFileWriter:
         self.error: str | None = None   # the first write error; later events are counted as lost
         self.lost = 0             # events not written because of that error
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name="events.jsonl writer", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     # -------------------------------------------------------------- the loop's side
@@ -73,7 +79,7 @@ class EventFileWriter:
                     self.lost += 1
                     continue
                 try:
-                    lines.append(json.dumps(self._encode(ev)) + "\n")
+                    lines.append(self._line(ev))
                 except Exception as exc:   # an event that cannot be encoded: say so in its place
                     lines.append(json.dumps({"encoding_error": f"{type(exc).__name__}: {exc}"}) + "\n")
             if not lines:
@@ -94,7 +100,7 @@ class EventFileWriter:
 
     # -------------------------------------------------------------- shutdown
     def close(self, timeout: float | None = 10.0) -> bool:
-        """Write everything queued, close the file, join the thread. False if the thread did not
+        """Write everything queued, close the file (if owned), join the thread. False if the thread did not
         finish within ``timeout`` s (a stuck file); then the file is left open."""
         if self._closed:
             return True
@@ -104,7 +110,8 @@ class EventFileWriter:
             return False
         self._closed = True
         try:
-            self.file.close()
+            if self.owns_file:
+                self.file.close()
         except Exception as exc:
             if self.error is None:
                 self.error = f"{type(exc).__name__}: {exc}"

@@ -33,6 +33,8 @@ class Code(str, enum.Enum):
     START_IN_FIXTURE = "start_in_fixture"   # a robot already inside a restricted zone / outside a safe one
     STATE_COMMAND = "state_command"
     STOP_REQUESTED = "stop_requested"   # the run was asked to stop (SIGTERM, SIGINT)
+    SERVICE = "service"                 # the service: serving, ready (sd_notify), its outputs
+    OPERATOR_COMMAND = "operator_command"   # an operator asked to enable or disable (who, how)
     SHUTDOWN = "shutdown"               # the last event of a run: devices shut down
     # per-pair state changes (the value is the state's name in lower case)
     ALIGNING = "aligning"

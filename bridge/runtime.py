@@ -12,6 +12,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -21,6 +22,7 @@ from .clock import RealClock, SimClock
 from .events import Code, Level
 from .realtime import RealtimeSettings, apply as apply_realtime
 from .scheduler import Scheduler
+from .sdnotify import Notifier
 from .teleop import Bridge
 
 log = logging.getLogger("teleop_bridge")
@@ -53,6 +55,7 @@ class Runner:
         self.applied_settings: dict = {}
         self.t_start = None
         self.stop_reason: str | None = None   # why the last run stopped early (should_stop)
+        self.started: bool | None = None      # the last run's start-up: every device active
 
     def telemetry(self) -> dict:
         """The bridge's snapshot plus the loop's timing statistics (off the hot path)."""
@@ -62,21 +65,37 @@ class Runner:
                        "phases_us": s["phases_us"], "settings": self.applied_settings}
         return out
 
-    def run(self, duration: float, actions=(), progress: Callable[[float, float], None] | None = None,
+    def run(self, duration: float | None, actions=(), progress: Callable[[float, float], None] | None = None,
             progress_every_s: float = 0.5, enable: bool = True,
-            should_stop: Callable[[], object] | None = None):
-        """Start the devices, enable (unless ``enable`` is False), loop for ``duration`` s or
-        until ``should_stop()`` is true (checked before each cycle; a string it returns is the
-        reason, e.g. ``"SIGTERM"``, kept in ``stop_reason`` and in a ``stop_requested`` event).
-        Then hold (every slave its current setpoint again, every master zero force), shut the
-        devices down (``Bridge.shutdown``: zero force, disable, deactivate, shut down; then a
-        ``shutdown`` event, the run's last), and restore the real-time settings. Returns the
-        loop's ``CycleStats``; ``progress(elapsed, duration)`` is called every ``progress_every_s``."""
+            should_stop: Callable[[], object] | None = None, notifier: Notifier | None = None,
+            commands: deque | None = None, stop_if_startup_fails: bool = False):
+        """Start the devices, enable (unless ``enable`` is False), loop for ``duration`` s (None:
+        until stopped) or until ``should_stop()`` is true (checked before each cycle; a string it
+        returns is the reason, e.g. ``"SIGTERM"``, kept in ``stop_reason`` and in a
+        ``stop_requested`` event). Then hold (every slave its current setpoint again, every master
+        zero force), shut the devices down (``Bridge.shutdown``: zero force, disable, deactivate,
+        shut down; then a ``shutdown`` event, the run's last), and restore the real-time settings.
+        Returns the loop's ``CycleStats``; ``progress(elapsed, duration)`` is called every
+        ``progress_every_s``.
+
+        The service's hooks: ``notifier`` (``sdnotify.Notifier``) gets ``READY=1`` once every
+        device is active and the loop is about to start (never if a device failed to start),
+        ``WATCHDOG=1`` from the cycle itself (``WatchdogPinger.tick``, at most every
+        WatchdogSec/2) and ``STOPPING=1`` when the loop ends. ``commands``: a deque of
+        ``callable(bridge)`` that other threads append to (operator requests); the cycle runs
+        each at its start, in the loop thread. ``stop_if_startup_fails``: no loop after a failed
+        start-up (``stop_reason`` "a device failed to start"; the devices are shut down)."""
         b = self.bridge
         self.stop_reason = None
-        b.startup()
+        self.started = b.startup()
+        if not self.started and stop_if_startup_fails:
+            self.stop_reason = "a device failed to start"
         if enable:
             b.enable()
+        tick = None
+        if notifier is not None:
+            pinger = notifier.pinger()
+            tick = pinger.tick if pinger.active else None
         pending = sorted(actions, key=lambda a: a[0])
         t0 = self.clock.now()
         self.t_start = t0
@@ -88,6 +107,8 @@ class Runner:
             while pending and pending[0][0] <= el:
                 _, fn = pending.pop(0)
                 fn(b)
+            while commands:
+                _run_command(b, commands.popleft())
             # read(); update(); write(); publish(): the runner times each phase by name
             lap = stats_ref.stats.lap
             b.read(k, now)
@@ -98,6 +119,8 @@ class Runner:
             lap("write")
             b.publish()
             lap("publish")
+            if tick is not None:
+                tick()       # WATCHDOG=1 from the cycle: a loop that stops cycling stops it
             if progress is not None and el >= next_progress[0]:
                 next_progress[0] += progress_every_s
                 progress(el, duration)
@@ -112,16 +135,26 @@ class Runner:
         self.applied_settings = self.applied.as_dict()  # what took effect (restore() undoes it)
 
         def stop_now() -> bool:
-            why = should_stop()
-            if why and self.stop_reason is None:
+            if self.stop_reason is not None:
+                return True
+            why = should_stop() if should_stop is not None else None
+            if why:
                 self.stop_reason = why if isinstance(why, str) else "stop requested"
             return bool(why)
 
         try:
+            if notifier is not None and not self.started:
+                notifier.status("a device failed to start (see the log); not ready")
+            elif notifier is not None and self.stop_reason is None:
+                notifier.ready(f"{len(b.slaves)} slaves and {len(b.pairs)} masters active; teleoperation "
+                               + ("enabling" if enable else "DISABLED until an operator enables it"))
             stats = self.scheduler.run(step, duration=duration,
-                                       should_stop=None if should_stop is None else stop_now)
+                                       should_stop=stop_now if should_stop is not None or self.stop_reason else None)
         finally:
             try:
+                if notifier is not None:
+                    notifier.stopping(f"stopping ({self.stop_reason or 'end of the run'}): slaves hold, "
+                                      "masters at zero force, devices shut down")
                 if self.stop_reason is not None:
                     b.emit(Level.INFO, "bridge", Code.STOP_REQUESTED,
                            f"{self.stop_reason}: stopping the run; slaves hold, masters at zero force")
@@ -141,6 +174,14 @@ class Runner:
         finally:
             b.shutdown()     # zero force once more, then disable, deactivate, shut down
             b.emit(Level.INFO, "bridge", Code.SHUTDOWN, "devices shut down; masters at zero force")
+
+
+def _run_command(bridge: Bridge, fn) -> None:
+    """An operator command in the loop thread; one that raises is an event, never out of the loop."""
+    try:
+        fn(bridge)
+    except Exception as exc:
+        bridge.emit(Level.WARNING, "bridge", Code.EXCEPTION, f"operator command failed: {type(exc).__name__}: {exc}")
 
 
 class SignalStop:

@@ -1,0 +1,171 @@
+"""``teleop-bridge serve``: the bridge as a systemd service (deploy/teleop-bridge.service).
+
+On the real clock, until SIGTERM or SIGINT:
+
+1. load the workcell (``--config``, /etc/teleop-bridge/bridge.toml under systemd), open the
+   session's outputs (a folder per start in ``--out``, default ``$STATE_DIRECTORY``: events.jsonl,
+   and whatever ``Service.outputs`` gets, e.g. an MCAP recorder) and the log lines on stdout;
+2. build the devices and start them (configure, activate); if one fails, no loop: the devices
+   are shut down and the exit status is 4, so that ``Restart=on-failure`` tries again;
+3. ``READY=1`` to systemd, then the loop, with teleoperation DISABLED: it is never enabled
+   automatically, after a boot or after a restart; an operator enables it (``bridge.operator``:
+   a zenoh query on ``teleop_bridge/<name>/operator/enable``, or ``--console``). The loop itself
+   sends ``WATCHDOG=1`` (every WatchdogSec/2): a stuck loop is killed by systemd;
+4. SIGTERM or SIGINT (``runtime.SignalStop``): ``STOPPING=1``, the loop ends, the slaves hold,
+   the masters get zero force, the devices are disabled, deactivated and shut down (the
+   ``shutdown`` event), the outputs are closed, exit 0. A second signal exits at once
+   (143 / 130) after a zero-force write to every master.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import pathlib
+import sys
+from collections import deque
+from typing import Callable
+
+from . import assemble as A
+from . import workcell as W
+from .clock import RealClock
+from .event_file import EventFileWriter
+from .events import Code, Level
+from .logs import LogLines
+from .operator import OperatorCommands, ZenohOperatorServer, console
+from .runtime import Runner, SignalStop
+from .scenario_run import SCRIPT_LEAD_S, loop_config
+from .sdnotify import Notifier
+from .teleop import Bridge
+
+EXIT_OK, EXIT_CONFIG, EXIT_FAULT = 0, 3, 4
+log = logging.getLogger("teleop_bridge")
+
+
+def default_out(environ=None) -> pathlib.Path:
+    """Where the sessions' folders go: systemd's ``StateDirectory`` (``$STATE_DIRECTORY``,
+    /var/lib/teleop-bridge), else ./runs."""
+    env = os.environ if environ is None else environ
+    first = (env.get("STATE_DIRECTORY") or "").split(":")[0]
+    return pathlib.Path(first) if first else pathlib.Path("runs")
+
+
+class Service:
+    """One start of the service: the workcell, its bridge and loop, the outputs, the operator
+    command paths. ``outputs``: objects with ``put(event)`` (the event sink: must only queue) and
+    ``close()``, closed in order after the devices are shut down; append a recorder here."""
+
+    def __init__(self, wc: W.Workcell, out_dir: pathlib.Path, log_lines: LogLines | None = None,
+                 notifier: Notifier | None = None, console_stream=None, stop: SignalStop | None = None):
+        self.wc = wc
+        self.name = wc.name or "teleop-bridge"
+        self.out_dir = out_dir
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.stop = stop
+        self.events_path = out_dir / "events.jsonl"
+        # writer threads start before the real-time settings (a thread inherits FIFO and the CPU)
+        self.events_file = EventFileWriter(self.events_path.open("w"))
+        self.outputs: list = [self.events_file] + ([log_lines] if log_lines is not None else [])
+        self.commands = OperatorCommands(deque(maxlen=64))
+        self.console_stream = console_stream
+        self.zenoh_server: ZenohOperatorServer | None = None
+        self._zenoh = None
+        self.clock = RealClock()
+        self.bridge: Bridge | None = None
+        self.runner: Runner | None = None
+
+    def sink(self, event) -> None:
+        for out in self.outputs:
+            out.put(event)
+
+    def build(self) -> None:
+        """The devices, the bridge and the runner (no device started yet)."""
+        t0 = self.clock.now() + SCRIPT_LEAD_S
+        scn = A.build(self.wc, clock=self.clock, t0=t0)
+        self.bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params, on_event=self.sink)
+        self.runner = Runner(self.bridge, loop_config(self.wc), self.clock)
+        if self.stop is not None:
+            self.stop.attach([pr.master for pr in self.bridge.pairs], self.clock.now, lambda: self.bridge.heartbeat)
+
+    def open_operator_paths(self) -> None:
+        """The zenoh queryable (with a ``[zenoh]`` table) and the console (``--console``)."""
+        b = self.bridge
+        if self.wc.zenoh is not None:
+            from drivers.crtk_zenoh import session as S
+
+            self._zenoh = S.acquire(self.wc.zenoh, self.name, W.base_dir_of(self.wc))
+            self.zenoh_server = ZenohOperatorServer(self._zenoh.session, self.name, self.commands)
+            b.emit(Level.INFO, "service", Code.SERVICE, f"operator commands on zenoh: "
+                   f"{self.zenoh_server.prefix}enable and {self.zenoh_server.prefix}disable")
+        else:
+            b.emit(Level.INFO, "service", Code.SERVICE, "no [zenoh] table: no remote operator commands")
+        if self.console_stream is not None:
+            console(self.console_stream, self.commands)
+            b.emit(Level.INFO, "service", Code.SERVICE, "operator console on standard input: enable, disable")
+
+    def run(self) -> int:
+        """Start, serve until stopped, shut down, close the outputs; the exit status."""
+        b = self.bridge
+        b.emit(Level.INFO, "service", Code.SERVICE,
+               f"serving workcell {self.name} on the real clock; teleoperation starts DISABLED; outputs in "
+               f"{self.out_dir}")
+        try:
+            self.open_operator_paths()
+            self.runner.run(None, enable=False, should_stop=self.stop, notifier=self.notifier,
+                            commands=self.commands.queue, stop_if_startup_fails=True)
+        finally:
+            self.close()
+        if not self.runner.started:
+            return EXIT_FAULT
+        return EXIT_OK
+
+    def close(self) -> None:
+        if self.zenoh_server is not None:
+            self.zenoh_server.close()
+            self.zenoh_server = None
+        if self._zenoh is not None:
+            self._zenoh.release()
+            self._zenoh = None
+        for out in self.outputs:
+            try:
+                out.close()
+            except Exception as exc:   # a recorder that cannot close must not stop the others
+                print(f"teleop-bridge: closing {type(out).__name__}: {exc}", file=sys.stderr)
+        self.notifier.close()
+
+
+def serve(config: str, out: str | None, log_format: str, use_console: bool,
+          config_error: Callable[[Exception], str]) -> int:
+    """The ``serve`` command (see the module docstring)."""
+    lines = LogLines(log_format)
+    root = logging.getLogger()
+    previous = root.handlers[:]
+    root.handlers = [lines.handler()]
+    try:
+        try:
+            wc = W.load(config, {"realtime": True})
+        except W.ConfigError as exc:
+            log.error(config_error(exc))
+            return EXIT_CONFIG
+        name = wc.name or pathlib.Path(config).stem
+        root_out = pathlib.Path(out) if out else default_out()
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        try:
+            out_dir = root_out / f"{stamp}-{name}"
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            log.error(f"cannot write the session's folder in {root_out}: {exc.strerror or exc}")
+            return EXIT_CONFIG
+        with SignalStop() as stop:
+            svc = Service(wc, out_dir, lines, Notifier(), sys.stdin if use_console else None, stop)
+            try:
+                svc.build()
+            except W.ConfigError as exc:
+                log.error(config_error(exc))
+                svc.close()
+                return EXIT_CONFIG
+            rc = svc.run()
+        return rc
+    finally:
+        lines.close()
+        root.handlers = previous
