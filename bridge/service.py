@@ -50,6 +50,26 @@ def default_out(environ=None) -> pathlib.Path:
     return pathlib.Path(first) if first else pathlib.Path("runs")
 
 
+_STATUS_CODES = {Code.ENABLING, Code.ENABLED, Code.DISABLED}
+
+
+class StatusLine:
+    """An output that turns the bridge's state changes and faults into ``STATUS=`` lines for
+    ``systemctl status`` (a non-blocking ``sendto``, a few per session; nothing per cycle)."""
+
+    def __init__(self, notifier: Notifier):
+        self.notifier = notifier
+
+    def put(self, event) -> None:
+        if event.level is Level.FAULT:
+            self.notifier.status(f"FAULT: {event.source}: {event.message}")
+        elif event.code in _STATUS_CODES:
+            self.notifier.status(f"{event.code.value}: {event.message}")
+
+    def close(self) -> None:
+        pass
+
+
 class Service:
     """One start of the service: the workcell, its bridge and loop, the outputs, the operator
     command paths. ``outputs``: objects with ``put(event)`` (the event sink: must only queue) and
@@ -65,7 +85,8 @@ class Service:
         self.events_path = out_dir / "events.jsonl"
         # writer threads start before the real-time settings (a thread inherits FIFO and the CPU)
         self.events_file = EventFileWriter(self.events_path.open("w"))
-        self.outputs: list = [self.events_file] + ([log_lines] if log_lines is not None else [])
+        self.outputs: list = [self.events_file, StatusLine(self.notifier)] + (
+            [log_lines] if log_lines is not None else [])
         self.commands = OperatorCommands(deque(maxlen=64))
         self.console_stream = console_stream
         self.zenoh_server: ZenohOperatorServer | None = None
