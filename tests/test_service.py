@@ -217,7 +217,7 @@ class RecordingNotifier(Notifier):
 
     def notify(self, *lines):
         self.lines.append(lines)
-        if lines[0] == "READY=1":
+        if lines[0] == "READY=1" and self.ready_lifecycles is None:
             self.ready_lifecycles = [d.lifecycle.value for d in self.devices_of()]
         self.order.append(lines[0].split("=")[0])
         return True
@@ -230,7 +230,7 @@ class FakeRecorder:
         self.events, self.order, self.closed = [], order, False
 
     def put(self, event):
-        self.events.append(event.code)
+        self.events.append(event.code if not self.closed else "put after close")
 
     def close(self):
         self.closed = True
@@ -286,6 +286,7 @@ def test_serve_stops_in_order_on_a_signal(tmp_path, sig):
     assert rc == 0
     assert states[0] == "DISABLED" and states[1]["ok"] and states[2] == "FOLLOWING", states
     assert svc.notifier.ready_lifecycles == ["active"] * 4
+    assert order.count("READY") == 1
     codes = [e.code for e in b.events]
     assert codes.index(Code.OPERATOR_COMMAND) < codes.index(Code.ENABLING), codes     # not enabled by itself
     op = next(e for e in b.events if e.code is Code.OPERATOR_COMMAND)
@@ -307,7 +308,7 @@ def test_serve_stops_in_order_on_a_signal(tmp_path, sig):
     for pr in b.pairs:
         assert not np.any(pr.master.last_command.force) and not np.any(pr.master.last_command.torque)
     # outputs closed after the last event, and they got every event
-    assert rec.closed and order[-1] == "recorder closed"
+    assert rec.closed and order.count("recorder closed") == 1 and order[-1] == "recorder closed"
     assert rec.events == codes
     lines = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     assert [x["code"] for x in lines] == [c.value for c in codes]
@@ -321,7 +322,18 @@ def test_serve_without_every_device_active_sends_no_ready_and_exits_4(tmp_path):
     Restart=on-failure tries again, DISABLED again)."""
     wc = W.load(_service_workcell(tmp_path), {"realtime": True})
     order: list = []
-    svc = Service(wc, tmp_path, None, None, None, None)
+
+    class StopAfter:            # bounds the test if the loop ran anyway
+        calls = 0
+
+        def attach(self, *a):
+            pass
+
+        def __call__(self):
+            self.calls += 1
+            return "TEST" if self.calls > 50 else None
+
+    svc = Service(wc, tmp_path, None, None, None, StopAfter())
     svc.notifier = RecordingNotifier(lambda: svc.bridge._devices(), order)
     svc.build()
     dev = svc.bridge.pairs[1].master
@@ -331,6 +343,7 @@ def test_serve_without_every_device_active_sends_no_ready_and_exits_4(tmp_path):
     dev.on_activate = broken
     assert svc.run() == 4
     assert "READY" not in order and "STOPPING" in order
+    assert any(ln[0].startswith("STATUS=a device failed to start") for ln in svc.notifier.lines)
     assert svc.runner.scheduler.stats.cycles == 0
     codes = [e.code for e in svc.bridge.events]
     assert Code.DEVICE_START in codes and codes[-1] is Code.SHUTDOWN
