@@ -640,3 +640,31 @@ def test_the_lock_pins_every_dependency_with_hashes_and_the_installs_use_it():
     mk = (REPO / "Makefile").read_text()
     assert "pip install -q --require-hashes -r $(LOCK)" in mk and "--no-deps" in mk
     assert "make test" in (REPO / ".ci" / "run").read_text()
+
+
+def test_a_second_signal_during_the_services_stop_zeroes_every_master_and_exits_at_once(tmp_path, monkeypatch):
+    """The service gives its masters to SignalStop: a second signal writes zero force to each of
+    them and exits at once with 128 + its number (os._exit, stubbed here)."""
+    from bridge import runtime as RT
+
+    wc = W.load(_service_workcell(tmp_path), {"realtime": True})
+    exits = []
+    monkeypatch.setattr(RT.os, "_exit", exits.append)
+    err = tmp_path / "stderr.txt"
+    with err.open("w") as stream, SignalStop(stream=stream) as stop:
+        svc = Service(wc, tmp_path, None, Notifier({}), None, stop)
+        svc.build()
+        written = {}
+        for pr in svc.bridge.pairs:
+            def spy(now, cmd, _name=pr.master.name, _real=pr.master.write):
+                written[_name] = cmd
+                return _real(now, cmd)
+            monkeypatch.setattr(pr.master, "write", spy)
+        stop._handle(signal.SIGTERM, None)
+        assert stop() == "SIGTERM" and exits == []
+        stop._handle(signal.SIGINT, None)
+        svc.close()
+    assert exits == [130]
+    assert sorted(written) == ["MTML", "MTMR"]
+    assert not any(np.any(c.force) or np.any(c.torque) for c in written.values())
+    assert "zero force written to MTML, MTMR" in err.read_text()
