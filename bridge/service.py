@@ -73,7 +73,9 @@ class StatusLine:
 class Service:
     """One start of the service: the workcell, its bridge and loop, the outputs, the operator
     command paths. ``outputs``: objects with ``put(event)`` (the event sink: must only queue) and
-    ``close()``, closed in order after the devices are shut down; append a recorder here."""
+    ``close()``, closed in order after the devices are shut down; append a recorder here (the
+    MCAP recorder: ``bridge.recorder`` gets the cycle records, ``outputs`` closes it). The log
+    lines get every event too and are closed last by ``serve``."""
 
     def __init__(self, wc: W.Workcell, out_dir: pathlib.Path, log_lines: LogLines | None = None,
                  notifier: Notifier | None = None, console_stream=None, stop: SignalStop | None = None):
@@ -85,8 +87,8 @@ class Service:
         self.events_path = out_dir / "events.jsonl"
         # writer threads start before the real-time settings (a thread inherits FIFO and the CPU)
         self.events_file = EventFileWriter(self.events_path.open("w"))
-        self.outputs: list = [self.events_file, StatusLine(self.notifier)] + (
-            [log_lines] if log_lines is not None else [])
+        self.outputs: list = [self.events_file, StatusLine(self.notifier)]
+        self.log_lines = log_lines   # closed by its owner, after the last line (``serve``)
         self.commands = OperatorCommands(deque(maxlen=64))
         self.console_stream = console_stream
         self.zenoh_server: ZenohOperatorServer | None = None
@@ -98,6 +100,8 @@ class Service:
     def sink(self, event) -> None:
         for out in self.outputs:
             out.put(event)
+        if self.log_lines is not None:
+            self.log_lines.put(event)
 
     def build(self) -> None:
         """The devices, the bridge and the runner (no device started yet)."""
@@ -185,7 +189,15 @@ def serve(config: str, out: str | None, log_format: str, use_console: bool,
                 log.error(config_error(exc))
                 svc.close()
                 return EXIT_CONFIG
-            rc = svc.run()
+            except Exception as exc:    # a device or the zenoh session that cannot be built
+                log.error(f"cannot build the workcell's devices: {type(exc).__name__}: {exc}")
+                svc.close()
+                return EXIT_FAULT
+            try:
+                rc = svc.run()
+            except Exception as exc:    # e.g. the zenoh session for operator commands cannot open
+                log.error(f"the service stopped: {type(exc).__name__}: {exc}")
+                return EXIT_FAULT
         return rc
     finally:
         lines.close()
