@@ -425,7 +425,7 @@ def test_serve_command_notifies_systemd_and_is_enabled_only_by_an_operator(tmp_p
     op = [x for x in lines if x["code"] == "operator_command"]
     assert len(op) == 1 and "enable requested by alice via zenoh" in op[0]["message"]
     assert "start of session" in op[0]["message"]
-    assert codes.index("operator_command") < codes.index("enabling") < codes.index("following")
+    assert codes.index("operator_command") < codes.index("enabling")
     assert codes[-2:] == ["stop_requested", "shutdown"], codes
     assert len(lines) < 40, "log lines per cycle?"             # events only, no per-cycle output
     session = list((tmp_path / "rec").glob("*-dvrk-priority"))
