@@ -39,7 +39,8 @@ class LoopConfig:
 class Runner:
     """Owns the loop of one bridge and times it (ros2_control's controller manager): the
     scheduler calls, each cycle, ``bridge.read``, ``update``, ``write`` and ``publish``, each
-    timed as a named phase (``scheduler.PHASES``). ``actions`` are (time, callable(bridge)) pairs
+    timed as a named phase (``scheduler.PHASES``; ``update`` laps its own five, the
+    ``scheduler.CONTROL_PHASES``). ``actions`` are (time, callable(bridge)) pairs
     run at the first cycle at or after their time (operator commands in scripts and tests)."""
 
     def __init__(self, bridge: Bridge, loop: LoopConfig, clock=None):
@@ -88,12 +89,11 @@ class Runner:
             while pending and pending[0][0] <= el:
                 _, fn = pending.pop(0)
                 fn(b)
-            # read(); update(); write(); publish(): the runner times each phase by name
+            # read(); update(); write(); publish(): each phase timed by name (update laps its own)
             lap = stats_ref.stats.lap
             b.read(k, now)
             lap("read")
-            b.update()
-            lap("control")
+            b.update(lap)
             b.write()
             lap("write")
             b.publish()

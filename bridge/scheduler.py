@@ -16,9 +16,15 @@ import numpy as np
 
 from bridge.clock import Clock
 
-__all__ = ["PHASES", "CycleStats", "Scheduler", "Step"]
+__all__ = ["PHASES", "CONTROL_PHASES", "CycleStats", "Scheduler", "Step"]
 
-PHASES: tuple[str, ...] = ("read", "control", "write", "publish")
+# The phases of one cycle, in order (DESIGN.md "One cycle"): ``read`` (every device's snapshot),
+# the bridge's update in five laps (``check`` requests and watchdogs, ``map`` state machines and
+# desired poses, ``solve`` Problem (6), ``command`` integration to setpoints, ``feedback`` Eq. (7)
+# forces and the cycle record), ``write`` (every command) and ``publish`` (recording).
+PHASES: tuple[str, ...] = ("read", "check", "map", "solve", "command", "feedback", "write", "publish")
+# The laps of the bridge's update; the summary also reports their sum per cycle as ``control``.
+CONTROL_PHASES: tuple[str, ...] = ("check", "map", "solve", "command", "feedback")
 
 Step = Callable[[int, float], "bool | None"]
 """``step(k, now)``: slot index and clock time at wake; return False to stop the loop."""
@@ -48,7 +54,9 @@ class CycleStats:
     Per cycle: slot, deadline, lateness (wake time minus deadline, on the loop's clock), the
     duration of each phase in ``PHASES`` (between ``lap`` calls) and the total step time
     (``begin`` to ``end``), both measured with ``timer`` (``time.perf_counter_ns``: real time even
-    under ``SimClock``). A phase not lapped in a cycle is stored as -1 and left out of the summary.
+    under ``SimClock``). A phase not lapped in a cycle is stored as -1 and left out of the summary
+    (its time counts in the next lap). The summary adds ``control``: per cycle, the sum of the
+    ``CONTROL_PHASES`` lapped in it (the bridge's whole update).
     The hot-path methods (``begin``, ``lap``, ``end``) only write into preallocated arrays.
     """
 
@@ -146,6 +154,10 @@ class CycleStats:
         for p, name in enumerate(PHASES):
             x = self._phase[p, :n]
             phases_us[name] = _percentiles_us(x[x >= 0])
+        rows = [self._phase_row[name] for name in CONTROL_PHASES]
+        sub = self._phase[rows, :n]
+        lapped = (sub >= 0).any(axis=0)
+        phases_us["control"] = _percentiles_us(np.where(sub >= 0, sub, 0).sum(axis=0)[lapped])
         phases_us["total"] = _percentiles_us(self._total[:n])
         return {
             "cycles": self.cycles,

@@ -54,6 +54,10 @@ def _rotate_into_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
                      c + w * tz + (-x * ty + y * tx)])
 
 
+def _no_lap(phase: str) -> None:
+    """``Bridge.update`` without phase timing."""
+
+
 @dataclass
 class TeleopParams:
     """Teleoperation and watchdog settings (SI units; timeouts in cycles of ``period_s``)."""
@@ -268,19 +272,27 @@ class Bridge:
         for message in dev.take_notices():
             self.emit(Level.WARNING, dev.name, Code.DEVICE_NOTICE, message)
 
-    def update(self) -> None:
+    def update(self, lap: Callable[[str], None] = _no_lap) -> None:
         """Requests, watchdogs, state machines, Problem (6), integration, Eq. (7); then the
-        cycle record. An exception becomes a FAULT, never leaves the loop."""
+        cycle record. An exception becomes a FAULT, never leaves the loop.
+
+        ``lap(name)`` (the runner's ``CycleStats.lap``) closes each phase of
+        ``scheduler.CONTROL_PHASES`` as it ends: ``check`` (requests, watchdogs), ``map`` (state
+        machines, desired poses), ``solve`` (the QP step) and ``command`` (integration), both only
+        when the QP ran, and ``feedback`` (Eq. (7) forces and the cycle record)."""
         try:
             self._requests()
             self._check()
+            lap("check")
             if not self._just_enabled:
                 self._transitions()
             self._just_enabled = False
-            self._solve()
+            lap("map")
+            self._solve(lap)
         except Exception as exc:  # a bug or a driver surprise: safe state, never out of the loop
             self.fault("bridge", Code.EXCEPTION, f"{type(exc).__name__} in the control cycle: {exc}")
         self._fill_record()
+        lap("feedback")
 
     def write(self) -> None:
         """Send every slave its setpoint and every master its wrench (body frame)."""
@@ -458,13 +470,15 @@ class Bridge:
             self.t_d[pr.robot], self.r_d[pr.robot] = pr.target()
         self._update_state()
 
-    def _solve(self) -> None:
-        """Problem (6) for every slave at once, integration to setpoints, Eq. (7) forces."""
+    def _solve(self, lap: Callable[[str], None] = _no_lap) -> None:
+        """Problem (6) for every slave at once, integration to setpoints, Eq. (7) forces
+        (``lap``: see ``update``)."""
         if self.state in (TeleopState.DISABLED, TeleopState.ENABLING, TeleopState.FAULT):
             for qd in self.qdot:
                 qd[:] = 0.0
             return
         res = self.qp.step(self.q_cmd, self.t_d, self.r_d)
+        lap("solve")
         self.last_result = res
         if not res.ok:
             # A failed step commands zero velocity (hold) at once; only a run of them is a FAULT.
@@ -479,6 +493,7 @@ class Bridge:
         for i, s in enumerate(self.qp.cols):
             self.qdot[i] = res.qdot[s].copy()
             self.q_cmd[i] = self.q_cmd[i] + self.dt * self.qdot[i]
+        lap("command")
         # Eq. (7): force from the slave's tracking error (kinematics at the setpoint the QP used).
         for pr in self.pairs:
             if pr.state is TeleopState.FOLLOWING:

@@ -336,7 +336,12 @@ def test_telemetry_exposes_state_and_loop_timing():
     assert tel["state"] == "FOLLOWING" and tel["heartbeat"] == 500
     assert set(tel["pairs"]) == {"pair0", "pair1"}
     assert tel["loop"]["cycles"] == 500
-    assert set(tel["loop"]["phases_us"]) >= {"read", "control", "write", "publish", "total"}
+    phases = tel["loop"]["phases_us"]
+    assert set(phases) == {"read", "check", "map", "solve", "command", "feedback", "write", "publish",
+                           "control", "total"}
+    # every phase was lapped while following; the update's laps add up to its whole
+    assert all(v["median"] is not None and v["median"] > 0.0 for v in phases.values())
+    assert phases["solve"]["median"] < phases["control"]["median"] < phases["total"]["median"]
     assert tel["qp"]["status"] == "solved"
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from bridge.clock import RealClock, SimClock
 from bridge.realtime import AppliedRealtime, RealtimeSettings, apply, fifo_permitted
-from bridge.scheduler import PHASES, CycleStats, Scheduler
+from bridge.scheduler import CONTROL_PHASES, PHASES, CycleStats, Scheduler
 
 P = 0.001
 
@@ -202,7 +202,7 @@ def test_summary_empty_is_none_not_nan():
     s = CycleStats(10).summary()
     assert (s["cycles"], s["overruns"], s["skipped_slots"]) == (0, 0, 0)
     assert s["lateness_us"] == {"median": None, "p99": None, "max": None}
-    assert set(s["phases_us"]) == {*PHASES, "total"}
+    assert set(s["phases_us"]) == {*PHASES, "control", "total"}
     for v in s["phases_us"].values():
         assert v == {"median": None, "p99": None, "max": None}
 
@@ -221,6 +221,8 @@ def test_summary_matches_numpy():
     for p, name in enumerate(PHASES):
         assert_stats_close(s["phases_us"][name], expected(phases[:, p]))
     assert_stats_close(s["phases_us"]["total"], expected(phases.sum(axis=1) + 100))
+    rows = [PHASES.index(name) for name in CONTROL_PHASES]   # the bridge's update, summed per cycle
+    assert_stats_close(s["phases_us"]["control"], expected(phases[:, rows].sum(axis=1)))
     assert not any(math.isnan(v) for v in s["lateness_us"].values())
 
 
@@ -230,8 +232,10 @@ def test_unlapped_phase_left_out():
     feed(stats, timer, [0, 0, 0], [[10_000, 20_000], [30_000], [50_000, 60_000]])
     s = stats.summary()["phases_us"]
     assert_stats_close(s["read"], expected([10_000, 30_000, 50_000]))
+    assert_stats_close(s["check"], expected([20_000, 60_000]))
+    # control sums the update's laps of a cycle; a cycle with none of them is left out
     assert_stats_close(s["control"], expected([20_000, 60_000]))
-    assert s["write"]["median"] is None
+    assert s["write"]["median"] is None and s["solve"]["median"] is None
 
 
 def test_ring_wraps_keeping_last_capacity_cycles():
@@ -246,7 +250,8 @@ def test_ring_wraps_keeping_last_capacity_cycles():
     assert (s["cycles"], s["overruns"], s["skipped_slots"]) == (n, 1, 3)   # counters over all
     assert stats.held == cap
     assert_stats_close(s["lateness_us"], expected(late[-cap:]))
-    assert_stats_close(s["phases_us"]["control"], expected(phases[-cap:, 1]))
+    assert_stats_close(s["phases_us"]["check"], expected(phases[-cap:, 1]))
+    assert_stats_close(s["phases_us"]["control"], expected(phases[-cap:, 1:6].sum(axis=1)))
     got = stats.samples()
     np.testing.assert_array_equal(got["slot"], np.arange(n - cap, n))        # oldest first
     np.testing.assert_array_equal(got["lateness_ns"], late[-cap:])
