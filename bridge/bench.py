@@ -134,7 +134,7 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
             "overrun_pct": round(100.0 * s["overruns"] / max(1, cycles), 3),
             "lateness_us": s["lateness_us"], "phases_us": s["phases_us"],
             "settings": runner.applied_settings,
-            "final_state": bridge.state.name,
+            "final_state": bridge.state.name, "fault": bridge.fault_reason,
             "qp_failures": bridge.qp_failures_total,
         }
     return out

@@ -172,11 +172,12 @@ class Pair:
         # plausibility of the master stream (the bridge's watchdogs set these)
         self.seq = -1                   # last seq seen, and the bridge time it arrived
         self.arrival = 0.0
-        self.prev_position: np.ndarray | None = None
+        self.prev_position: list[float] | None = None   # m, the last fresh sample's position
         self.prev_stamp = 0.0
         self.settle = 0                 # plausible samples still needed after a jump
         self.write_failed = False       # the last force command did not reach the master
         self.why_unusable: str | None = "no data"
+        self.pose_ok = False            # this cycle's snapshot has a finite position and a usable quaternion
         # the desired tool pose moves no faster than this (m and rad per cycle)
         self.max_step = tool_speed_m_s * period_s
         self.max_turn = tool_angular_speed_rad_s * period_s

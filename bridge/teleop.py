@@ -44,10 +44,24 @@ from .pair import Pair, PairConfig, RampLimits, TeleopState
 __all__ = ["Bridge", "PairConfig", "TeleopParams", "TeleopState", "Event"]
 
 
-def _rotate_into_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """R(q)^T v for a unit quaternion q = (w, x, y, z): a base-frame vector in the body frame."""
-    w, x, y, z = (q / math.sqrt(float(q @ q))).tolist()
-    a, b, c = v.tolist()
+def _frozen_zeros(n: int) -> np.ndarray:
+    """A read-only zero vector: shared by every command that holds (no allocation, and nobody
+    can write into what a device may keep)."""
+    z = np.zeros(n)
+    z.flags.writeable = False
+    return z
+
+
+_ZERO3 = _frozen_zeros(3)
+
+
+def _rotate_into_body(q, v) -> np.ndarray:
+    """R(q)^T v for a quaternion q = (w, x, y, z) (normalised here): a base-frame vector in the
+    body frame. Plain floats (arrays or sequences in, a new (3,) array out)."""
+    w, x, y, z = q.tolist() if type(q) is np.ndarray else q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    a, b, c = v.tolist() if type(v) is np.ndarray else v
     # t = 2 (q_v x v) with q conjugated, then v + w t + q_v x t (q_v negated for the inverse)
     tx, ty, tz = 2.0 * (-y * c + z * b), 2.0 * (-z * a + x * c), 2.0 * (-x * b + y * a)
     return np.array([a + w * tx + (-y * tz + z * ty), b + w * ty + (-z * tx + x * tz),
@@ -142,10 +156,13 @@ class Bridge:
         self.qp_failures_total = 0
         self.last_result = None
         self.state = TeleopState.DISABLED
+        # The setpoints and joint velocities are handed to the slaves as they are (no copy): they
+        # are never written in place, only rebound to new arrays (or to the read-only zeros).
         self.q_cmd = [np.zeros(m) for m in n]
         # A slave gets commands only once its setpoint was taken from a finite measurement.
         self.cmd_valid = [False] * len(n)
-        self.qdot = [np.zeros(m) for m in n]
+        self._zero_qdot = [_frozen_zeros(m) for m in n]
+        self.qdot = list(self._zero_qdot)
         self.slave_snaps: list[SlaveSnapshot | None] = [None] * len(self.slaves)
         # per slave: the last seq seen and the bridge time it arrived (freshness by arrival)
         self._slave_seq = [-1] * len(self.slaves)
@@ -181,8 +198,7 @@ class Bridge:
     def safe_state(self, state: TeleopState | None = None) -> None:
         """Hold every slave (zero joint velocity: the setpoint stays where it is) and zero every
         master force; with ``state``, every pair enters it."""
-        for qd in self.qdot:
-            qd[:] = 0.0
+        self.qdot[:] = self._zero_qdot
         for pr in self.pairs:
             if state is not None:
                 pr.state = state
@@ -337,8 +353,9 @@ class Bridge:
     def _check(self) -> None:
         """Every device is checked before any state-specific code runs."""
         now, lim = self.now, self.limits
-        for pr in self.pairs:  # every state: nothing may act on an old freshness verdict
-            pr.why_unusable = WD.master_unusable(pr.snap, now, lim, pr.arrival)
+        for pr in self.pairs:  # every state: nothing may act on an old verdict (once per cycle)
+            pr.pose_ok = ok = WD.master_pose_ok(pr.snap)
+            pr.why_unusable = WD.master_unusable(pr.snap, now, lim, pr.arrival, ok)
             pr.fresh = pr.why_unusable is None
         st = self.state
         if st in (TeleopState.DISABLED, TeleopState.FAULT):
@@ -353,7 +370,7 @@ class Bridge:
             if f is not None:
                 return self.fault(f.source, f.code, f.message)
         for pr in self.pairs:
-            f = WD.master_fault(pr.master.name, pr.snap, pr.master.status.message)
+            f = WD.master_fault(pr.master.name, pr.snap, pr.master.status.message, pr.pose_ok)
             if f is not None:
                 return self.fault(f.source, f.code, f.message)
             if pr.fresh:
@@ -385,7 +402,7 @@ class Bridge:
         # references are captured again before following starts, so a jump there moves nothing.
         jump = WD.master_jump(pr.prev_position, pr.prev_stamp, snap, self.limits) \
             if pr.state is TeleopState.FOLLOWING else None
-        pr.prev_position, pr.prev_stamp = snap.position.copy(), snap.stamp
+        pr.prev_position, pr.prev_stamp = snap.position.tolist(), snap.stamp
         if jump is not None:
             pr.settle = self.params.master_settle_cycles
             pr.filter.reset(snap.position)
@@ -430,7 +447,7 @@ class Bridge:
             return
         for i, snap in enumerate(self.slave_snaps):
             self.q_cmd[i] = np.array(snap.position, dtype=float)
-            self.qdot[i][:] = 0.0
+            self.qdot[i] = self._zero_qdot[i]
         found = WD.fixture_violations(self.qp.constraints, self.kins, self.q_cmd)
         if found:
             self.fault("bridge", Code.START_IN_FIXTURE, "not enabling: " + WD.describe_violations(found)
@@ -474,8 +491,7 @@ class Bridge:
         """Problem (6) for every slave at once, integration to setpoints, Eq. (7) forces
         (``lap``: see ``update``)."""
         if self.state in (TeleopState.DISABLED, TeleopState.ENABLING, TeleopState.FAULT):
-            for qd in self.qdot:
-                qd[:] = 0.0
+            self.qdot[:] = self._zero_qdot
             return
         res = self.qp.step(self.q_cmd, self.t_d, self.r_d)
         lap("solve")
@@ -497,10 +513,9 @@ class Bridge:
         # Eq. (7): force from the slave's tracking error (kinematics at the setpoint the QP used).
         for pr in self.pairs:
             if pr.state is TeleopState.FOLLOWING:
-                k = self.kins[pr.robot]
-                t_err = k.t - pr.t_d
-                pr.force = pr.impedance.compute(t_err, pr.mapping.R_master_from_slave, pr.mapping.scale,
-                                                pr.filter.velocity)
+                (x, y, z), (xd, yd, zd) = self.kins[pr.robot].t.tolist(), pr.t_d.tolist()
+                pr.force = pr.impedance.compute((x - xd, y - yd, z - zd), pr.mapping.R_master_from_slave_rows,
+                                                pr.mapping.scale, pr.filter.velocity_floats)
             else:
                 pr.zero_force()
 
@@ -520,7 +535,7 @@ class Bridge:
         for p, pr in enumerate(self.pairs):
             rec.state[p] = int(pr.state)
             rec.force[p] = pr.force
-            if pr.snap is not None:
+            if pr.snap is not None and pr.snap.position.shape == (3,):
                 rec.master_pos[p] = pr.snap.position
             else:
                 rec.master_pos[p] = np.nan
@@ -539,20 +554,23 @@ class Bridge:
             src[pr.robot] = pr.snap.source_stamp if following else 0.0
             g = pr.snap.gripper if following else math.nan
             jaw[pr.robot] = g if math.isfinite(g) else math.nan
+        disabled = self.state is TeleopState.DISABLED
         for i, dev in enumerate(self.slaves):
-            if not self.cmd_valid[i] or self.state is TeleopState.DISABLED:
+            if not self.cmd_valid[i] or disabled:
                 continue
-            if not dev.write(now, SlaveCommand(self.q_cmd[i].copy(), self.qdot[i].copy(), hb, src[i], jaw[i])):
+            # no copies: q_cmd and qdot are never written in place (see __init__), a device may keep them
+            if not dev.write(now, SlaveCommand(self.q_cmd[i], self.qdot[i], hb, src[i], jaw[i])):
                 # the slave no longer gets setpoints: nothing else is safe
                 self.fault(dev.name, Code.SLAVE_WRITE_FAILED, f"setpoint not sent: {dev.io_error}")
         for pr in self.pairs:
-            f = pr.force
-            if pr.state is not TeleopState.FOLLOWING or not np.isfinite(f).all():
-                f = np.zeros(3)
-            # Eq. (7) gives the force in the master base frame; CRTK body/servo_cf wants the body frame.
-            if pr.snap is not None and f.any() and WD.finite(pr.snap.orientation):
-                f = _rotate_into_body(pr.snap.orientation, f)
-            pr.command = MasterCommand(force=f, torque=np.zeros(3), heartbeat=hb)
+            f = _ZERO3
+            # a force only while following on this cycle's verdict (fresh: a usable pose and quaternion)
+            if pr.state is TeleopState.FOLLOWING and pr.fresh:
+                f0, f1, f2 = pr.force.tolist()
+                if (f0 or f1 or f2) and math.isfinite(f0) and math.isfinite(f1) and math.isfinite(f2):
+                    # Eq. (7) gives the force in the master base frame; CRTK body/servo_cf wants the body frame.
+                    f = _rotate_into_body(pr.snap.orientation, (f0, f1, f2))
+            pr.command = MasterCommand(force=f, torque=_ZERO3, heartbeat=hb)
             ok = pr.master.write(now, pr.command)
             if not ok and not pr.write_failed:
                 # the operator may be feeling a stale force: hold this pair, zero its force (sent
@@ -562,8 +580,8 @@ class Bridge:
                 pr.zero_force()
                 if pr.state in (TeleopState.FOLLOWING, TeleopState.CLUTCHED):
                     pr.enter(TeleopState.ALIGNING, "force command failed")
+                    self._update_state()   # the only state change here (a fault updates it itself)
             pr.write_failed = not ok
-        self._update_state()
 
     # ------------------------------------------------------------------ telemetry
     def telemetry(self) -> dict:

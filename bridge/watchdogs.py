@@ -6,6 +6,10 @@ watchdog goes here, with a code in ``events.Code`` and a test.
 
 Freshness has one rule (``fresh``): a valid stamp (> 0) no older than the timeout less half a
 period (a sample stamped just after the previous cycle counts as one cycle old, not two).
+
+The checks on 3- and 4-vectors and joint vectors run in plain floats (numpy's per-call cost is
+larger than the arithmetic); a master's pose verdict (``master_pose_ok``) can be computed once per
+cycle and handed to both ``master_unusable`` and ``master_fault``.
 """
 from __future__ import annotations
 
@@ -50,8 +54,21 @@ class Limits:
 
 def quat_ok(q: np.ndarray) -> bool:
     """A usable orientation: a finite 4-vector of plausible norm."""
-    n2 = float(q @ q) if q.shape == (4,) else math.nan
-    return math.isfinite(n2) and QUAT_NORM2_MIN < n2 < QUAT_NORM2_MAX
+    if q.shape != (4,):
+        return False
+    w, x, y, z = q.tolist()
+    n2 = w * w + x * x + y * y + z * z       # NaN or inf if any entry is
+    return QUAT_NORM2_MIN < n2 < QUAT_NORM2_MAX
+
+
+def _position_shape(snap: MasterSnapshot) -> str:
+    return f"master position of shape {snap.position.shape}, expected (3,)"
+
+
+def master_pose_ok(snap: MasterSnapshot | None) -> bool:
+    """A master sample with a finite position (3,) and a usable quaternion (``quat_ok``)."""
+    return snap is not None and snap.position.shape == (3,) and finite(snap.position) \
+        and quat_ok(snap.orientation)
 
 
 def fresh(stamp: float, now: float, timeout_s: float, period_s: float, arrival: float | None = None) -> bool:
@@ -109,7 +126,12 @@ def slave_fault(name: str, snap: SlaveSnapshot | None, q_cmd: np.ndarray, track:
     if snap.position.shape != q_cmd.shape or snap.velocity.shape != q_cmd.shape:
         return Fault(name, Code.SLAVE_SHAPE, f"{snap.position.shape} joint positions and {snap.velocity.shape} "
                      f"velocities, expected {q_cmd.shape}")
-    err = np.abs(snap.position - q_cmd)
+    for p, c, lim_j in zip(snap.position.tolist(), q_cmd.tolist(), track.tolist()):
+        if abs(p - c) > lim_j:
+            break
+    else:
+        return None
+    err = np.abs(snap.position - q_cmd)     # a fault: the report names the worst joint
     if (err > track).any():
         j = int(np.argmax(err - track))
         return Fault(name, Code.TRACKING_ERROR, f"joint {j + 1} is {err[j]:.4f} from its setpoint "
@@ -130,35 +152,43 @@ def slave_unusable(snap: SlaveSnapshot | None, n: int, now: float, lim: Limits,
     return None
 
 
-def master_fault(name: str, snap: MasterSnapshot | None, detail: str = "") -> Fault | None:
-    """A master that sends garbage or reports FAULT (a stale master only holds its pair)."""
+def master_fault(name: str, snap: MasterSnapshot | None, detail: str = "",
+                 pose_ok: bool | None = None) -> Fault | None:
+    """A master that sends garbage or reports FAULT (a stale master only holds its pair).
+    ``pose_ok``: ``master_pose_ok(snap)`` if already known this cycle."""
     if snap is None:
         return None
-    if snap.stamp > 0.0 and not (finite(snap.position) and quat_ok(snap.orientation)):
-        return Fault(name, Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion")
+    if pose_ok is None:
+        pose_ok = master_pose_ok(snap)
+    if snap.stamp > 0.0 and not pose_ok:
+        return Fault(name, Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion"
+                     if snap.position.shape == (3,) else _position_shape(snap))
     if snap.state is OperatingState.FAULT:
         return Fault(name, Code.MASTER_FAULT, f"master reports FAULT ({detail})")
     return None
 
 
 def master_unusable(snap: MasterSnapshot | None, now: float, lim: Limits,
-                    arrival: float | None = None) -> str | None:
-    """Why a master cannot drive its pair now (None: fresh, enabled, finite, valid quaternion)."""
+                    arrival: float | None = None, pose_ok: bool | None = None) -> str | None:
+    """Why a master cannot drive its pair now (None: fresh, enabled, finite, valid quaternion).
+    ``pose_ok``: ``master_pose_ok(snap)`` if already known this cycle."""
     why = _age_problem(snap, now, lim.master_timeout_s, lim, arrival)
     if why is not None:
         return why
-    if not (finite(snap.position) and quat_ok(snap.orientation)):
-        return "non-finite pose or invalid quaternion"
+    if not (master_pose_ok(snap) if pose_ok is None else pose_ok):
+        return "non-finite pose or invalid quaternion" if snap.position.shape == (3,) else _position_shape(snap)
     return None
 
 
-def master_jump(prev_position: np.ndarray | None, prev_stamp: float, snap: MasterSnapshot,
-                lim: Limits) -> str | None:
+def master_jump(prev_position, prev_stamp: float, snap: MasterSnapshot, lim: Limits) -> str | None:
     """A master sample implausibly far from the previous one: the speed between the two samples
-    (over at least one period) beyond ``lim.master_speed_m_s``. Returns the reason, or None."""
+    (over at least one period) beyond ``lim.master_speed_m_s``. Returns the reason, or None.
+    ``prev_position``: the previous sample's position (3,), array or floats, or None."""
     if prev_position is None:
         return None
-    step = float(np.linalg.norm(snap.position - prev_position))
+    x, y, z = snap.position.tolist()
+    a, b, c = prev_position.tolist() if isinstance(prev_position, np.ndarray) else prev_position
+    step = math.sqrt((x - a) ** 2 + (y - b) ** 2 + (z - c) ** 2)
     dt = max(snap.stamp - prev_stamp, lim.period_s)
     if step > lim.master_speed_m_s * dt:
         return (f"master moved {step * 1e3:.1f} mm in {dt * 1e3:.1f} ms ({step / dt:.2f} m/s, "

@@ -66,7 +66,12 @@ class VelocityKalman:
 
     A measurement with any non-finite entry is treated as missing: only the prediction is run,
     ``last_valid`` becomes False and ``n_invalid`` counts consecutive missing samples. The first
-    finite measurement of a filter that was never reset initialises it (``reset(z)``).
+    finite measurement of a filter that was never reset initialises it (``reset(z)``). A
+    measurement of the wrong shape raises ``ValueError``.
+
+    The hot path computes in plain floats (a few axes: numpy's per-call cost is larger than the
+    arithmetic) with the same operations, in the same order, as the vectorised form
+    ``p += dt v; r = z - p; p += kp r; v += kv r`` (tests/test_filters.py holds that form).
     """
 
     def __init__(self, n_axes: int, dt: float, accel_noise: float = 10.0, meas_noise: float = 2e-5):
@@ -84,10 +89,11 @@ class VelocityKalman:
         self._P = p
         self._kp = float(k[0])
         self._kv = float(k[1])
-        self._p = np.zeros(self.n_axes)
+        self._shape = (self.n_axes,)
+        self._pf = [0.0] * self.n_axes     # the state in floats (what update computes on)
+        self._vf = [0.0] * self.n_axes
+        self._p = np.zeros(self.n_axes)    # the same state as arrays (what the views show)
         self._v = np.zeros(self.n_axes)
-        self._r = np.zeros(self.n_axes)    # innovation
-        self._tmp = np.zeros(self.n_axes)
         self._p_ro = self._p.view()
         self._p_ro.flags.writeable = False
         self._v_ro = self._v.view()
@@ -116,6 +122,11 @@ class VelocityKalman:
         """Filtered velocity (read-only view, m/s)."""
         return self._v_ro
 
+    @property
+    def velocity_floats(self) -> list[float]:
+        """The filtered velocity as plain floats (m/s; a new list, for float callers)."""
+        return self._vf.copy()
+
     def reset(self, z: np.ndarray, velocity: np.ndarray | None = None) -> None:
         """Initialise at position ``z`` with zero (or the given) velocity."""
         z = np.asarray(z, dtype=float)
@@ -126,32 +137,41 @@ class VelocityKalman:
             raise ValueError("reset needs a finite position and velocity")
         self._p[:] = z
         self._v[:] = v
+        self._pf = self._p.tolist()
+        self._vf = self._v.tolist()
         self.initialized = True
         self.last_valid = True
         self.n_invalid = 0
 
     def update(self, z: np.ndarray) -> np.ndarray:
         """Predict, then correct with the measured position ``z`` (n_axes,); return the velocity."""
-        if not self.initialized:
+        if type(z) is not np.ndarray:
             z = np.asarray(z, dtype=float)
-            if z.shape == (self.n_axes,) and np.all(np.isfinite(z)):
+        if not self.initialized:
+            if z.shape == self._shape and np.all(np.isfinite(z)):
                 self.reset(z)
             else:
                 self.last_valid = False
                 self.n_invalid += 1
             return self._v_ro
-        p, v, r, tmp = self._p, self._v, self._r, self._tmp
-        np.multiply(v, self.dt, out=tmp)
-        p += tmp                                   # predict: p = p + dt v, v = v
-        np.subtract(z, p, out=r)                   # innovation
-        if math.isfinite(float(np.dot(r, r))):     # False if any entry of z is nan or inf
-            np.multiply(r, self._kp, out=tmp)
-            p += tmp
-            np.multiply(r, self._kv, out=tmp)
-            v += tmp
+        if z.shape != self._shape:
+            raise ValueError(f"measurement of shape {z.shape}, expected {self._shape}")
+        dt = self.dt
+        p = [pi + vi * dt for pi, vi in zip(self._pf, self._vf)]    # predict: p = p + dt v, v = v
+        r = [zi - pi for zi, pi in zip(z.tolist(), p)]              # innovation
+        s = 0.0
+        for ri in r:
+            s += ri * ri
+        if math.isfinite(s):                       # False if any entry of z is nan or inf
+            kp, kv = self._kp, self._kv
+            self._pf = p = [pi + ri * kp for pi, ri in zip(p, r)]
+            self._vf = v = [vi + ri * kv for vi, ri in zip(self._vf, r)]
+            self._v[:] = v
             self.last_valid = True
             self.n_invalid = 0
         else:
+            self._pf = p
             self.last_valid = False
             self.n_invalid += 1
+        self._p[:] = p
         return self._v_ro

@@ -23,6 +23,11 @@ import math
 import numpy as np
 
 
+def _floats(a) -> list:
+    """A vector (or a matrix, as rows) as plain floats: arrays through ``tolist``, sequences as they are."""
+    return a.tolist() if type(a) is np.ndarray else a
+
+
 class MasterImpedance:
     """Force feedback for one master: stiffness on the slave's tracking error plus damping.
 
@@ -30,6 +35,9 @@ class MasterImpedance:
     by at most ``rate_max * dt`` in norm per cycle. ``zero()`` and non-finite inputs set the output
     to exactly zero at once: dropping the force is never rate limited, on purpose (safety first:
     the operator must never be pushed by a stale or undefined force); rising again from zero is.
+
+    ``compute`` works in plain floats (3-vectors: numpy's per-call cost is larger than the
+    arithmetic); tests/test_impedance.py checks it against the vector form on random input.
     """
 
     def __init__(self, eta_f: float, eta_v: float, dt: float,
@@ -45,54 +53,61 @@ class MasterImpedance:
         self.dt = float(dt)             # s
         self.force_max = float(force_max)   # N
         self.rate_max = float(rate_max)     # N/s
-        self._force = np.zeros(3)
+        self._f = (0.0, 0.0, 0.0)           # the last output, N (master base frame)
         self.last_valid = True
         self.saturated = False
         self.rate_limited = False
 
     @property
     def force(self) -> np.ndarray:
-        """Last output (N, master base frame)."""
-        return self._force.copy()
+        """Last output (N, master base frame; a new array)."""
+        return np.array(self._f)
 
     def zero(self) -> None:
         """Output exactly zero now (not rate limited) and restart the rate limiter from zero."""
-        self._force[:] = 0.0
+        self._f = (0.0, 0.0, 0.0)
         self.saturated = False
         self.rate_limited = False
 
     def _invalid(self) -> np.ndarray:
         self.zero()
         self.last_valid = False
-        return self._force.copy()
+        return np.zeros(3)
 
-    def compute(self, t_err_slave: np.ndarray, R_master_from_slave: np.ndarray, scale: float,
-                master_velocity: np.ndarray) -> np.ndarray:
-        """Force on the master (3,) N from ``t_err_slave = t - t_d`` (3,) m, slave base frame.
+    def compute(self, t_err_slave, R_master_from_slave, scale: float, master_velocity) -> np.ndarray:
+        """Force on the master (3,) N (a new array) from ``t_err_slave = t - t_d`` (3,) m, slave
+        base frame, ``R_master_from_slave`` (3, 3) and ``master_velocity`` (3,) m/s: arrays or
+        plain sequences (rows for R).
 
         Any non-finite input (or a scale that is not > 0) gives zero force and ``last_valid = False``.
         """
         if not (math.isfinite(scale) and scale > 0.0):
             return self._invalid()
-        R = np.asarray(R_master_from_slave, dtype=float)
-        e = np.asarray(t_err_slave, dtype=float)
-        v = np.asarray(master_velocity, dtype=float)
-        r = R.ravel()
-        # sum of squares: not finite iff some entry is nan or inf (cheaper than np.isfinite, no warnings)
-        if not math.isfinite(float(e @ e) + float(v @ v) + float(r @ r)):
+        e0, e1, e2 = _floats(t_err_slave)
+        v0, v1, v2 = _floats(master_velocity)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _floats(R_master_from_slave)
+        # sum of squares: not finite iff some entry is nan or inf (cheaper than a test per entry)
+        if not math.isfinite(e0 * e0 + e1 * e1 + e2 * e2 + v0 * v0 + v1 * v1 + v2 * v2
+                             + r00 * r00 + r01 * r01 + r02 * r02 + r10 * r10 + r11 * r11 + r12 * r12
+                             + r20 * r20 + r21 * r21 + r22 * r22):
             return self._invalid()
-        f = (self.eta_f / scale) * (R @ e) - self.eta_v * v
-        n2 = float(f @ f)
+        k, c = self.eta_f / scale, self.eta_v
+        f0 = k * (r00 * e0 + r01 * e1 + r02 * e2) - c * v0
+        f1 = k * (r10 * e0 + r11 * e1 + r12 * e2) - c * v1
+        f2 = k * (r20 * e0 + r21 * e1 + r22 * e2) - c * v2
         self.last_valid = True
-        n = math.sqrt(n2)
+        n = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         self.saturated = n > self.force_max
         if self.saturated:
-            f *= self.force_max / n
-        d = f - self._force
-        nd = math.sqrt(float(d @ d))
+            a = self.force_max / n
+            f0, f1, f2 = f0 * a, f1 * a, f2 * a
+        p0, p1, p2 = self._f
+        d0, d1, d2 = f0 - p0, f1 - p1, f2 - p2
+        nd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         step = self.rate_max * self.dt
         self.rate_limited = nd > step
         if self.rate_limited:
-            f = self._force + d * (step / nd)
-        self._force[:] = f
-        return f
+            a = step / nd
+            f0, f1, f2 = p0 + d0 * a, p1 + d1 * a, p2 + d2 * a
+        self._f = (f0, f1, f2)
+        return np.array(self._f)

@@ -8,6 +8,10 @@ re-capture never makes the target jump. Orientation is absolute once aligned:
 and ``q_tool_offset`` maps the master handle frame onto the slave tool frame. A misaligned
 capture therefore gives an orientation step equal to ``alignment_error``; the caller gates
 following on it (5 deg in the dVRK).
+
+The per-cycle methods (``target``, ``mapped_orientation``, ``alignment_error``) compute in plain
+floats: on 3- and 4-vectors numpy's per-call cost is larger than the arithmetic. They take arrays
+or sequences and return arrays (tests/test_mapping.py checks them against the matrix form).
 """
 from __future__ import annotations
 
@@ -15,13 +19,27 @@ import math
 
 import numpy as np
 
-from controllers.quaternion import conj, from_matrix, hamiplus4, haminus4, mul, to_matrix
+from controllers.quaternion import from_matrix, hamiplus4, haminus4, to_matrix
 
 _IDENTITY_Q = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def _finite(*arrays: np.ndarray) -> bool:
     return all(bool(np.all(np.isfinite(a))) for a in arrays)
+
+
+def _floats(a) -> list[float]:
+    """The entries of a 1-D array or sequence as plain floats."""
+    return a.tolist() if type(a) is np.ndarray else np.asarray(a, dtype=float).tolist()
+
+
+def _unit4(q) -> tuple[float, float, float, float]:
+    """A 4-vector divided by its norm; ValueError for a zero (or non-finite) norm."""
+    w, x, y, z = _floats(q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not n > 1e-9:
+        raise ValueError("master_quat has zero norm")
+    return w / n, x / n, y / n, z / n
 
 
 class MotionMapping:
@@ -44,8 +62,13 @@ class MotionMapping:
         self.q_tool_offset = q_off / np.linalg.norm(q_off)
         # q_reg * q_m * q_off == hamiplus4(q_reg) @ haminus4(q_off) @ q_m
         self._M = hamiplus4(self.q_reg) @ haminus4(self.q_tool_offset)
+        self._Mf = tuple(tuple(row) for row in self._M.tolist())     # the same, in floats
+        self._Rf = tuple(tuple(row) for row in self._R.tolist())
+        # R_registration.T as nested tuples (immutable: handed out without a copy)
+        self.R_master_from_slave_rows = tuple(tuple(row) for row in self._R.T.tolist())
         self._p_m0: np.ndarray | None = None
         self._p_s0: np.ndarray | None = None
+        self._p_m0f = self._p_s0f = (0.0, 0.0, 0.0)
         self.capture_alignment_error = math.nan
 
     @property
@@ -64,11 +87,11 @@ class MotionMapping:
 
     def mapped_orientation(self, master_quat: np.ndarray) -> np.ndarray:
         """``q_reg * q_m * q_tool_offset`` (unit; ``master_quat`` is normalised first)."""
-        q = np.asarray(master_quat, dtype=float)
-        n = math.sqrt(float(q @ q))
-        if not n > 1e-9:
-            raise ValueError("master_quat has zero norm")
-        return self._M @ (q / n)
+        return np.array(self._mapped(master_quat))
+
+    def _mapped(self, master_quat) -> list[float]:
+        w, x, y, z = _unit4(master_quat)
+        return [a * w + b * x + c * y + d * z for a, b, c, d in self._Mf]
 
     def capture(self, master_pos: np.ndarray, master_quat: np.ndarray,
                 slave_pos: np.ndarray, slave_quat: np.ndarray) -> None:
@@ -83,6 +106,7 @@ class MotionMapping:
             raise ValueError("zero-norm quaternion")
         self._p_m0 = pm.copy()
         self._p_s0 = ps.copy()
+        self._p_m0f, self._p_s0f = tuple(pm.tolist()), tuple(ps.tolist())
         self.capture_alignment_error = self.alignment_error(qm, qs)
 
     def target(self, master_pos: np.ndarray, master_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -92,14 +116,22 @@ class MotionMapping:
         """
         if self._p_m0 is None:
             raise RuntimeError("capture() must be called before target()")
-        p = self._p_s0 + self.scale * (self._R @ (np.asarray(master_pos, dtype=float) - self._p_m0))
-        return p, self.mapped_orientation(master_quat)
+        x, y, z = _floats(master_pos)
+        m0, s0, k = self._p_m0f, self._p_s0f, self.scale
+        dx, dy, dz = x - m0[0], y - m0[1], z - m0[2]
+        p = np.array([s0[i] + k * (a * dx + b * dy + c * dz) for i, (a, b, c) in enumerate(self._Rf)])
+        return p, np.array(self._mapped(master_quat))
 
     def alignment_error(self, master_quat: np.ndarray, slave_quat: np.ndarray) -> float:
         """Angle (rad, [0, pi]) between the mapped master orientation and the slave orientation."""
-        b = np.asarray(slave_quat, dtype=float)
-        if not float(b @ b) > 1e-18:
+        bw, bx, by, bz = _floats(slave_quat)
+        if not bw * bw + bx * bx + by * by + bz * bz > 1e-18:
             raise ValueError("slave_quat has zero norm")
-        e = mul(conj(self.mapped_orientation(master_quat)), b)   # relative rotation, any norm
+        aw, ax, ay, az = self._mapped(master_quat)
+        # e = conj(a) * b: the relative rotation (any norm)
+        ew = aw * bw + ax * bx + ay * by + az * bz
+        ex = aw * bx - ax * bw - ay * bz + az * by
+        ey = aw * by + ax * bz - ay * bw - az * bx
+        ez = aw * bz - ax * by + ay * bx - az * bw
         # atan2 form: accurate for small angles (acos of the dot product is not), sign-invariant
-        return 2.0 * math.atan2(math.sqrt(float(e[1:] @ e[1:])), abs(float(e[0])))
+        return 2.0 * math.atan2(math.sqrt(ex * ex + ey * ey + ez * ez), abs(ew))

@@ -27,8 +27,14 @@ import numpy as np
 
 def all_finite(*arrays: np.ndarray) -> bool:
     """All entries of every array finite (a NaN or inf anywhere makes the sum non-finite): the
-    check every snapshot and command value passes before it is used."""
-    return all(math.isfinite(float(np.asarray(a).sum())) for a in arrays)
+    check every snapshot and command value passes before it is used. A 1-D array is summed in
+    plain floats (a joint or 3-vector: cheaper than numpy's reduction, the same verdict but for
+    sums beyond 1.8e308, which overflow in either order)."""
+    for a in arrays:
+        s = sum(a.tolist()) if type(a) is np.ndarray and a.ndim == 1 else np.asarray(a).sum()
+        if not math.isfinite(float(s)):
+            return False
+    return True
 
 
 class Lifecycle(enum.Enum):

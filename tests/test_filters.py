@@ -152,3 +152,82 @@ def test_reset_and_views():
 
 def test_finite_difference():
     np.testing.assert_allclose(finite_difference(np.array([0.0, 1.0]), np.array([1e-3, 0.5]), 1e-3), [1.0, -500.0])
+
+
+class NumpyKalman:
+    """The vectorised numpy form the float hot path replaced (the specification of its arithmetic)."""
+
+    def __init__(self, f: VelocityKalman):
+        self.dt, self.kp, self.kv = f.dt, float(f.gain[0]), float(f.gain[1])
+        self.p, self.v = np.zeros(f.n_axes), np.zeros(f.n_axes)
+        self.last_valid, self.n_invalid = True, 0
+
+    def reset(self, z, v):
+        self.p[:], self.v[:] = z, v
+
+    def update(self, z):
+        tmp = self.v * self.dt
+        self.p += tmp
+        r = z - self.p
+        if np.isfinite(float(np.dot(r, r))):
+            self.p += r * self.kp
+            self.v += r * self.kv
+            self.last_valid, self.n_invalid = True, 0
+        else:
+            self.last_valid, self.n_invalid = False, self.n_invalid + 1
+        return self.v
+
+
+@pytest.mark.parametrize("n_axes", [1, 3, 4])
+def test_float_path_equals_the_numpy_form_with_nan_and_inf(n_axes):
+    """Random positions with NaN, +inf and -inf entries at random samples: bit-for-bit the same
+    state and flags as the vectorised numpy form (same operations in the same order)."""
+    rng = np.random.default_rng(11 + n_axes)
+    z = rng.uniform(-0.2, 0.2, (3000, n_axes)) + np.cumsum(rng.normal(0, 1e-4, (3000, n_axes)), axis=0)
+    bad = rng.random(z.shape) < 0.02
+    z[bad] = rng.choice([np.nan, np.inf, -np.inf], bad.sum())
+    f = VelocityKalman(n_axes, DT)
+    ref = NumpyKalman(f)
+    v0 = rng.normal(0, 0.1, n_axes)
+    f.reset(np.full(n_axes, 0.05), v0)
+    ref.reset(np.full(n_axes, 0.05), v0)
+    for k in range(1, len(z)):
+        out = f.update(z[k])
+        want = ref.update(z[k])
+        np.testing.assert_array_equal(out, want)
+        np.testing.assert_array_equal(f.position, ref.p)
+        assert (f.last_valid, f.n_invalid) == (ref.last_valid, ref.n_invalid)
+        assert f.velocity_floats == want.tolist()
+    assert np.isfinite(f.position).all() and (~bad.any(axis=1)).sum() > 2500
+
+
+def test_equals_filterpy_at_the_steady_state_on_random_input():
+    """filterpy's KalmanFilter with its covariance held at the steady state (so its gain is the
+    steady-state one) gives the same estimates to 1e-12 on random, jumpy input; a sample with a
+    NaN is skipped by both (filterpy: predict only)."""
+    rng = np.random.default_rng(5)
+    f = VelocityKalman(3, DT)
+    kfs = [build_filterpy_model(DT, f.accel_noise, f.meas_noise) for _ in range(3)]
+    z = rng.uniform(-0.05, 0.05, (2000, 3))
+    z[rng.random(2000) < 0.03, 1] = np.nan
+    f.reset(z[0])
+    for a, kf in enumerate(kfs):
+        kf.x = np.array([[z[0, a]], [0.0]])
+    for k in range(1, len(z)):
+        v = f.update(z[k])
+        for a, kf in enumerate(kfs):
+            kf.P = f.covariance
+            kf.predict()
+            if np.isfinite(z[k]).all():
+                kf.update(z[k, a])
+            assert abs(v[a] - kf.x[1, 0]) <= 1e-12 * max(1.0, abs(kf.x[1, 0]))
+            assert abs(f.position[a] - kf.x[0, 0]) <= 1e-12
+
+
+def test_wrong_shape_measurement_raises():
+    f = VelocityKalman(3, DT)
+    f.reset(np.zeros(3))
+    for z in (np.zeros(2), np.zeros(4), np.zeros((3, 1)), np.zeros(1)):
+        with pytest.raises(ValueError):
+            f.update(z)
+    np.testing.assert_array_equal(f.position, 0.0)

@@ -153,3 +153,60 @@ def test_any_non_finite_entry_gives_zero(index, bad, eta):
     f = imp.compute(flat[:3], flat[3:12].reshape(3, 3), 0.5, flat[12:])
     np.testing.assert_array_equal(f, 0.0)
     assert not imp.last_valid
+
+
+class VectorImpedance:
+    """The numpy vector form the float path replaced (the specification of its arithmetic)."""
+
+    def __init__(self, imp: MasterImpedance):
+        self.imp, self.f = imp, np.zeros(3)
+
+    def compute(self, e, R, scale, v):
+        imp = self.imp
+        if not (np.isfinite(scale) and scale > 0.0) or not (np.isfinite(e).all() and np.isfinite(R).all()
+                                                            and np.isfinite(v).all()):
+            self.f = np.zeros(3)
+            return self.f.copy(), False, False
+        f = (imp.eta_f / scale) * (R @ e) - imp.eta_v * v
+        n = np.linalg.norm(f)
+        sat = n > imp.force_max
+        if sat:
+            f = f * (imp.force_max / n)
+        d = f - self.f
+        nd = np.linalg.norm(d)
+        lim = nd > imp.rate_max * imp.dt
+        if lim:
+            f = self.f + d * (imp.rate_max * imp.dt / nd)
+        self.f = f
+        return f.copy(), bool(sat), bool(lim)
+
+
+def test_float_path_matches_the_vector_form_on_random_input():
+    """Random errors, rotations, scales and velocities (some saturating, some rate limited, some
+    with a NaN or inf entry): the same force to 1e-12 N and the same flags."""
+    rng = np.random.default_rng(9)
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT, force_max=10.0, rate_max=500.0)
+    ref = VectorImpedance(imp)
+    seen = {"sat": 0, "lim": 0, "bad": 0}
+    for k in range(3000):
+        e = rng.normal(0, rng.choice([1e-4, 3e-3, 0.05]), 3)
+        R = to_matrix(from_axis_angle(rng.normal(size=3), rng.uniform(-np.pi, np.pi)))
+        v = rng.normal(0, 0.2, 3)
+        scale = rng.uniform(0.1, 1.0)
+        if rng.random() < 0.05:
+            arr = [e, R.ravel(), v][rng.integers(3)]
+            arr[rng.integers(arr.size)] = rng.choice([np.nan, np.inf, -np.inf])
+            seen["bad"] += 1
+        as_lists = k % 2 == 1    # the bridge passes plain sequences; tests pass arrays
+        args = (e.tolist(), tuple(map(tuple, R.tolist())), scale, v.tolist()) if as_lists else (e, R, scale, v)
+        f = imp.compute(*args)
+        with np.errstate(invalid="ignore"):
+            f_ref, sat, lim = ref.compute(e, R, scale, v)
+        np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(imp.force, f_ref, rtol=0, atol=1e-12)
+        if np.isfinite(f_ref).all() and f_ref.any():
+            assert (imp.saturated, imp.rate_limited) == (sat, lim)
+            seen["sat"] += sat
+            seen["lim"] += lim
+        assert f is not imp.force and f.shape == (3,)
+    assert min(seen.values()) > 50, seen

@@ -110,3 +110,95 @@ def test_finite_input_gives_finite_output_and_no_jump(p_m0, q_m0, p_s0, p_m, q_m
     p, q = mp.target(p_m, q_m)
     assert np.all(np.isfinite(p)) and np.all(np.isfinite(q))
     np.testing.assert_allclose(np.linalg.norm(q), 1.0, atol=1e-12)
+
+
+def _reference(mp: MotionMapping, p_m0, p_s0, p_m, q_m, q_s):
+    """The matrix form the float hot path replaced: target position and orientation, and the
+    alignment error, from the mapping's registration matrix and quaternions."""
+    from controllers.quaternion import conj, hamiplus4, haminus4
+
+    p = p_s0 + mp.scale * (mp.R_registration @ (p_m - p_m0))
+    q = hamiplus4(mp.q_reg) @ haminus4(mp.q_tool_offset) @ (q_m / np.linalg.norm(q_m))
+    e = mul(conj(q), q_s)
+    return p, q, 2.0 * np.arctan2(np.linalg.norm(e[1:]), abs(e[0]))
+
+
+def test_float_path_matches_the_matrix_form_on_random_input():
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        R = to_matrix(from_axis_angle(rng.normal(size=3), rng.uniform(-np.pi, np.pi)))
+        q_off = from_axis_angle(rng.normal(size=3), rng.uniform(-np.pi, np.pi))
+        mp = MotionMapping(rng.uniform(0.05, 2.0), R, q_off)
+        p_m0, p_s0 = rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.5, 0.5, 3)
+        mp.capture(p_m0, QI, p_s0, QI)
+        p_m, q_m, q_s = rng.uniform(-0.5, 0.5, 3), rng.normal(size=4) * rng.uniform(0.1, 3), rng.normal(size=4)
+        p, q = mp.target(p_m, q_m)
+        p_ref, q_ref, err_ref = _reference(mp, p_m0, p_s0, p_m, q_m, q_s)
+        np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(q, q_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(mp.mapped_orientation(list(q_m)), q_ref, rtol=0, atol=1e-12)
+        assert mp.alignment_error(q_m, q_s) == pytest.approx(err_ref, abs=1e-12)
+        assert p.shape == (3,) and q.shape == (4,)
+
+
+def _outcome(fn, *args):
+    """What a call gives: 'raises', or the finiteness pattern of its (array) results."""
+    try:
+        out = fn(*args)
+    except ValueError:
+        return "raises"
+    return tuple(tuple(np.isfinite(np.atleast_1d(o)).tolist()) for o in (out if isinstance(out, tuple) else (out,)))
+
+
+def _matrix_form(mp):
+    """target and alignment_error in the matrix form, with the old checks (zero/NaN norm raises)."""
+    from controllers.quaternion import conj, hamiplus4, haminus4
+
+    M = hamiplus4(mp.q_reg) @ haminus4(mp.q_tool_offset)
+
+    def mapped(q):
+        n = np.sqrt(float(q @ q))
+        if not n > 1e-9:
+            raise ValueError("zero norm")
+        return M @ (q / n)
+
+    def target(p_m, q_m):
+        return 0.5 * (mp.R_registration @ (p_m - np.zeros(3))), mapped(q_m)
+
+    def alignment(q_m, q_s):
+        if not float(q_s @ q_s) > 1e-18:
+            raise ValueError("zero norm")
+        e = mul(conj(mapped(q_m)), q_s)
+        return 2.0 * np.arctan2(np.linalg.norm(e[1:]), abs(e[0]))
+    return target, alignment
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_input_behaves_as_the_matrix_form(bad):
+    """The caller checks finiteness; with NaN or inf anywhere the float path gives the same
+    outcome as the matrix form: the same entries non-finite, or ValueError (a zero or NaN norm)."""
+    mp = MotionMapping(0.5, RZ90)
+    mp.capture(np.zeros(3), QI, np.zeros(3), QI)
+    target, alignment = _matrix_form(mp)
+    with np.errstate(all="ignore"):
+        for i in range(4):
+            p_m, q = np.zeros(3), QI.copy()
+            if i < 3:
+                p_m[i] = bad
+            q_bad = QI.copy()
+            q_bad[i] = bad
+            for args in ((p_m, QI), (np.zeros(3), q_bad), (np.zeros(3), np.zeros(4))):
+                assert _outcome(mp.target, *args) == _outcome(target, *args)
+            for args in ((q_bad, QI), (QI, q_bad), (np.zeros(4), QI), (QI, np.zeros(4))):
+                assert _outcome(mp.alignment_error, *args) == _outcome(alignment, *args)
+    assert _outcome(mp.target, np.array([bad, 0, 0]), QI)[0] == (False, False, False)  # 0 * NaN is NaN
+    for shape in (2, 4):
+        with pytest.raises(ValueError):
+            mp.target(np.zeros(shape), QI)
+    with pytest.raises(ValueError):
+        mp.target(np.zeros(3), np.array([1.0, 0.0, 0.0]))
+
+
+def test_master_from_slave_rows_are_the_transpose():
+    mp = MotionMapping(0.5, to_matrix(from_axis_angle([1, 2, 3], 0.7)))
+    np.testing.assert_array_equal(np.array(mp.R_master_from_slave_rows), mp.R_master_from_slave)
