@@ -237,10 +237,12 @@ class Pair:
     def _capped(self, t: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The Cartesian speed cap: move from last cycle's desired pose towards (t, r) by at most
         ``max_step`` (m) and ``max_turn`` (rad)."""
-        d = t - self.t_d
-        n = math.sqrt(float(d @ d))
+        (x, y, z), (xd, yd, zd) = t.tolist(), self.t_d.tolist()     # plain floats: a 3-vector
+        dx, dy, dz = x - xd, y - yd, z - zd
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
         if n > self.max_step:
-            t = self.t_d + d * (self.max_step / n)
+            a = self.max_step / n
+            t = np.array([xd + dx * a, yd + dy * a, zd + dz * a])
         angle = Q.angle_between(self.r_d, r)
         if angle > self.max_turn:
             r = Q.slerp(self.r_d, r, self.max_turn / angle)

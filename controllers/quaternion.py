@@ -116,9 +116,13 @@ def from_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:
-    """Rotation angle (rad, in [0, pi]) between the orientations a and b (sign-invariant)."""
-    c = abs(float(np.dot(a, b))) / (np.linalg.norm(a) * np.linalg.norm(b))
-    return 2.0 * float(np.arccos(min(1.0, c)))
+    """Rotation angle (rad, in [0, pi]) between the orientations a and b (sign-invariant); 0 when
+    either has a zero or non-finite norm. Plain floats (called every cycle by the speed cap)."""
+    aw, ax, ay, az = a.tolist() if type(a) is np.ndarray else a
+    bw, bx, by, bz = b.tolist() if type(b) is np.ndarray else b
+    den = math.sqrt(aw * aw + ax * ax + ay * ay + az * az) * math.sqrt(bw * bw + bx * bx + by * by + bz * bz)
+    c = abs(aw * bw + ax * bx + ay * by + az * bz) / den if den else math.nan
+    return 2.0 * math.acos(min(1.0, c))   # min(1.0, nan) is 1.0: a NaN gives 0, as numpy's arccos form did
 
 
 def slerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:

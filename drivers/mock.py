@@ -156,13 +156,18 @@ class FaultInjector:
         return None
 
     def _deliver(self, now: float):
-        """One read: apply slow / stop / freeze / nan to a fresh sample and number it."""
+        """One read: apply slow / stop / freeze / nan to a fresh sample and number it.
+
+        The sample the host builds owns its arrays (``_fresh_snapshot`` copies the model's state)
+        and is delivered as it is, without a second copy: the device keeps a reference to it only
+        to re-deliver it (copied) under a later 'stop'. Callers do not write into snapshots (the
+        bridge never does); one that did would change what such a 'stop' re-delivers."""
         if not self._faults:  # nothing injected: the fast path
             snap = self._fresh_snapshot(now)
             self._seq += 1
             snap.seq = self._seq
             self._last_snapshot = snap
-            return _copy_snapshot(snap)
+            return snap
         slow = self.fault_active("slow", now)
         if slow is not None and self.clock is not None:
             self.clock.consume(float(slow.params["delay_s"]))
@@ -222,9 +227,10 @@ class _EmulatedStateMachine(FaultInjector):
                 if self.state is not OperatingState.FAULT:
                     self._enter_fault(now, f"injected fault at t={f.start:.6f} s")
                 break
-        requests, self._requests = self._requests, []
-        for command in requests:
-            self._handle_request(now, command)
+        if self._requests:
+            requests, self._requests = self._requests, []
+            for command in requests:
+                self._handle_request(now, command)
         self._check_watchdog(now)
         self._t_serviced = now if prev is None else max(prev, now)
 
@@ -275,8 +281,10 @@ class _EmulatedStateMachine(FaultInjector):
 class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
     """Base of emulated slaves: states, heartbeat watchdog, command checks and history.
 
-    Subclasses implement the motion model: ``_measured()`` -> (position, velocity) to report,
-    ``_command(now, position, velocity)`` for an accepted setpoint, ``_hold(now)`` to hold position,
+    Subclasses implement the motion model: ``_measured()`` -> (position, velocity) to report (new
+    arrays: the snapshot owns them), ``_command(now, position, velocity)`` for an accepted setpoint
+    (the device's own copy, also kept in ``commands``: the model may keep it but never writes into
+    it), ``_hold(now)`` to hold position,
     and optionally ``_advance(now)`` (integrate to ``now``) and ``_begin_cycle()`` (once per read).
 
     Watchdog (like the dVRK FPGA's): while ENABLED, if the ``heartbeat`` of accepted commands has not
@@ -319,7 +327,7 @@ class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
             return
         self._advance(now)
         self._service(now)
-        try:
+        try:  # the one copy of the command's arrays (the caller's stay the caller's)
             cmd = SlaveCommand(np.array(command.position, dtype=float), np.array(command.velocity, dtype=float),
                                int(command.heartbeat))
         except Exception as exc:  # garbage from the caller becomes a status, never an exception
@@ -338,7 +346,7 @@ class EmulatedSlave(_EmulatedStateMachine, SlaveDevice):
             self._last_heartbeat = cmd.heartbeat
             self._heartbeat_time = now
         if self.state is OperatingState.ENABLED:
-            self._command(now, cmd.position.copy(), cmd.velocity.copy())
+            self._command(now, cmd.position, cmd.velocity)   # the one copy, taken above
 
     def _reject(self, now: float, why: str) -> None:
         self.n_rejected += 1
@@ -469,8 +477,21 @@ class ButtonScript:
                 raise ValueError(f"event time must be finite, got {t!r}")
             self._times[f].append(t)
             self._values[f].append(float(v) if f == "gripper" else bool(v))
+        self._change_times = sorted({t for times in self._times.values() for t in times})
+        self._cached = (math.inf, -math.inf, ButtonState())   # [t_lo, t_hi) on which it holds
 
     def state(self, t: float) -> ButtonState:
+        """The buttons at ``t`` s (the same immutable value while no event falls in between)."""
+        lo, hi, cached = self._cached
+        if lo <= t < hi:
+            return cached
+        i = bisect.bisect_right(self._change_times, t)
+        times = self._change_times
+        value = self._state(t)
+        self._cached = (times[i - 1] if i else -math.inf, times[i] if i < len(times) else math.inf, value)
+        return value
+
+    def _state(self, t: float) -> ButtonState:
         values = ButtonState()._asdict()
         for f in BUTTON_FIELDS:
             i = bisect.bisect_right(self._times[f], t)
@@ -523,7 +544,7 @@ class EmulatedMaster(_EmulatedStateMachine, MasterDevice):
         if self.lifecycle is not Lifecycle.ACTIVE:
             return
         self._service(now)
-        try:
+        try:  # the one copy of the command's arrays (never written in place here)
             cmd = MasterCommand(np.array(command.force, dtype=float), np.array(command.torque, dtype=float),
                                 int(command.heartbeat))
         except Exception as exc:
@@ -534,8 +555,8 @@ class EmulatedMaster(_EmulatedStateMachine, MasterDevice):
         if cmd.force.shape != (3,) or cmd.torque.shape != (3,) or not all_finite(cmd.force, cmd.torque):
             self._reject(now, "non-finite or mis-shaped wrench")
             return
-        if self.state is OperatingState.ENABLED:
-            self._force, self._torque = cmd.force.copy(), cmd.torque.copy()
+        if self.state is OperatingState.ENABLED:   # cmd's arrays are this device's own copy
+            self._force, self._torque = cmd.force, cmd.torque
 
     def _reject(self, now: float, why: str) -> None:
         self.n_rejected += 1

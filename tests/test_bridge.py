@@ -11,6 +11,7 @@ from bridge.runtime import LoopConfig, Runner
 from bridge.teleop import Bridge, PairConfig, TeleopParams, TeleopState
 from controllers import quaternion as Q
 from controllers.qp import QPResult
+from drivers.base import MasterSnapshot
 from drivers.mock import MockSlave, ScriptedMaster
 from sim_backends.scenes import dvrk_scene
 
@@ -443,3 +444,129 @@ def test_failed_qp_step_sends_zero_force():
     bad = np.nonzero(~b.recorder.qp_ok[: b.recorder.n] & (b.recorder.state[: b.recorder.n, 0] == 3))[0]
     assert len(bad) == 3 and np.all(f[bad] == 0.0)
     assert b.state is TeleopState.FOLLOWING
+
+
+class KeepingSlave(MockSlave):
+    """A slave that keeps every command object it is handed, as given (no copy), with a copy of
+    its values at the time of the write: a driver may keep what it is handed."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.kept = []
+
+    def on_write(self, now, command):
+        self.kept.append((command, command.position.copy(), command.velocity.copy()))
+        super().on_write(now, command)
+
+
+class KeepingMaster(ScriptedMaster):
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.kept = []
+
+    def on_write(self, now, command):
+        self.kept.append((command, command.force.copy(), command.torque.copy()))
+        super().on_write(now, command)
+
+
+def test_commands_handed_to_devices_are_never_changed_afterwards():
+    """The bridge hands its setpoint, velocity and force arrays to the devices without copies:
+    through following, clutch, a QP hold, a fault, re-enabling and disabling, no command a device
+    kept changes after its write (a changed one would be a wrong setpoint sent later)."""
+    sc = dvrk_scene()
+    _, r0 = sc.home_targets()
+    clock = SimClock(1.0)
+    slaves = [KeepingSlave(k.name, k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
+    masters = [KeepingMaster(f"MTM{i}", clock=clock,
+                             trajectory=(lambda t, r=r, i=i: (np.array([0.02 * math.sin(3 * t + i), 0.01 * t % 0.02, 0.0]), r)),
+                             events=[(1.0, "operator_present", True), (1.6, "clutch", True), (1.8, "clutch", False)])
+               for i, r in enumerate(r0)]
+    pairs = [PairConfig(f"pair{i}", m.name, i, scale=0.5) for i, m in enumerate(masters)]
+    b = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=DT))
+    slaves[1].inject("nan", at=2.2, duration=0.05)            # FAULT (safe state), then enable again
+    runner = Runner(b, LoopConfig(period_s=DT, simulated=True), clock)
+    runner.run(2.8, actions=[(1.4, lambda br: br.safe_state()), (1.9, lambda br: br.safe_state()),
+                             (2.4, lambda br: br.enable()), (2.7, lambda br: br.disable())])
+    codes = {e.code.value for e in b.events}
+    assert {"following", "clutched", "slave_non_finite"} <= codes
+    moved = 0
+    for dev in slaves:
+        assert len(dev.kept) > 1000
+        for cmd, pos, vel in dev.kept:
+            np.testing.assert_array_equal(cmd.position, pos)
+            np.testing.assert_array_equal(cmd.velocity, vel)
+        moved += sum(not np.array_equal(a[1], b_[1]) for a, b_ in zip(dev.kept, dev.kept[1:]))
+    forces = 0
+    for dev in masters:
+        for cmd, force, torque in dev.kept:
+            np.testing.assert_array_equal(cmd.force, force)
+            np.testing.assert_array_equal(cmd.torque, torque)
+            forces += bool(force.any())
+    assert moved > 500 and forces > 500     # the setpoints did move and forces were sent
+
+
+def test_rotate_into_body_matches_scipy():
+    """R(q)^T v against scipy's Rotation on random (also non-unit) quaternions."""
+    from scipy.spatial.transform import Rotation
+
+    from bridge.teleop import _rotate_into_body
+
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        q = rng.normal(size=4) * rng.uniform(0.5, 2.0)
+        v = rng.normal(size=3) * 10.0
+        want = Rotation.from_quat([q[1], q[2], q[3], q[0]]).inv().apply(v)
+        np.testing.assert_allclose(_rotate_into_body(q, v), want, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(_rotate_into_body(q.tolist(), tuple(v)), want, rtol=0, atol=1e-12)
+
+
+def test_body_frame_force_reaches_a_rotated_master():
+    """A registration of 90 deg about z, so the aligned master handle is turned away from the
+    base frame: the force it is sent is the Eq. (7) force rotated into its body frame (what the
+    device gets is R(q_master)^T f, f in the master base frame)."""
+    rz = Q.from_axis_angle([0, 0, 1], math.pi / 2)
+    sc = dvrk_scene()
+    _, r0 = sc.home_targets()
+    traj = [(lambda t, r=Q.mul(Q.conj(rz), r): (np.array([0.03 * t, 0.0, 0.0]), r)) for r in r0]
+    b, runner, slaves, masters = make(trajectory=traj, registration=Q.to_matrix(rz))
+    runner.run(1.0)
+    rec = b.recorder
+    R_body = Q.to_matrix(Q.mul(Q.conj(rz), r0[0]))       # the master's constant orientation
+    row = {t: k for k, t in enumerate(rec.t[:rec.n])}
+    checked = 0
+    for t, cmd in masters[0].commands:
+        k = row.pop(t, None)      # the cycle's own write (the shutdown writes zero at the same time)
+        if k is not None and rec.state[k, 0] == TeleopState.FOLLOWING and np.linalg.norm(rec.force[k, 0]) > 0.05:
+            np.testing.assert_allclose(cmd.force, R_body.T @ rec.force[k, 0], atol=1e-12)
+            assert not np.allclose(cmd.force, rec.force[k, 0], atol=1e-3)    # the rotation matters
+            checked += 1
+    assert checked > 300
+
+
+@pytest.mark.parametrize("shape", [2, 4])
+def test_mis_shaped_master_position_faults_without_a_crash(shape):
+    """A master driver that delivers a position of the wrong length: FAULT naming the shape,
+    the loop runs on (the cycle record takes NaN for that master), the slaves hold."""
+    bad_at = 1.0
+    r0 = dvrk_scene().home_targets()[1]
+    traj = [(lambda t, r=r0[0]: (np.zeros(shape) if t >= bad_at else np.zeros(3), r)),
+            (lambda t, r=r0[1]: (np.zeros(3), r))]
+
+    class LooseMaster(ScriptedMaster):   # a driver that does not check the shape it delivers
+        def _fresh_snapshot(self, now):
+            p, q = self.trajectory(now)
+            b = self._buttons(now)
+            return MasterSnapshot(now, np.array(p, dtype=float), np.array(q, dtype=float), b.clutch,
+                                  b.operator_present, b.gripper, self.state)
+
+    b, runner, slaves, masters = make(trajectory=traj)
+    m = masters[0]
+    loose = LooseMaster(m.name, trajectory=m.trajectory, events=m.buttons.events, clock=runner.clock)
+    b.pairs[0].master = loose
+    runner.run(1.5)
+    assert b.state is TeleopState.FAULT
+    fault = next(e for e in b.events if e.level.value == "fault")
+    assert fault.code.value == "master_non_finite" and f"shape ({shape},)" in fault.message
+    rec = b.recorder
+    k = cycle_of(b, bad_at + 0.01)
+    assert np.isnan(rec.master_pos[k:rec.n, 0]).all() and not np.isnan(rec.master_pos[k:rec.n, 1]).any()

@@ -356,3 +356,52 @@ def test_drivers_are_found_by_name_after_importing_the_packages():
         assert "unknown slave driver 'ethercat'" in str(exc) and "mock" in str(exc) and "sim" in str(exc)
     else:
         raise AssertionError("an unknown driver must be a clear error")
+
+
+def test_button_state_is_the_same_from_the_cache_in_any_order():
+    """The buttons at a time are a pure function of it: queried forwards, backwards, at and
+    around every event time, the cached answer equals the one computed from the events."""
+    events = [(0.5, "operator_present", True), (1.0, "clutch", True), (1.5, "clutch", False),
+              (0.2, "gripper", 0.3), (1.0, "gripper", 0.1), (2.0, "operator_present", False)]
+    bs, fresh = ButtonScript(events), ButtonScript(events)
+    times = [t + d for t, *_ in events for d in (-1e-9, 0.0, 1e-9)] + [-1.0, 0.0, 0.7, 1.2, 3.0, math.inf]
+    rng = np.random.default_rng(0)
+    for t in times + times[::-1] + list(rng.permutation(times)) + list(rng.uniform(-0.5, 2.5, 300)):
+        assert bs.state(t) == fresh._state(t), t
+    assert bs.state(1.0) == (True, True, 0.1) and bs.state(1.0 - 1e-9) == (False, True, 0.3)
+    assert ButtonScript().state(5.0) == (False, False, 0.0)
+
+
+def test_devices_own_their_copies_of_commands_and_snapshots():
+    """One copy on each side of the device boundary: a caller that writes into the arrays of a
+    command after handing it over, or into a snapshot it was given, changes nothing in the device
+    (its history, its applied setpoint or force, its next sample)."""
+    s = slave()
+    q, v = np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0])
+    s.read(0.0)
+    s.write(0.0, SlaveCommand(q, v, 1))
+    q[:] = 9.0
+    v[:] = 9.0
+    snap = s.read(DT)
+    np.testing.assert_array_equal(snap.position, [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(snap.velocity, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(s.last_command.position, [0.1, 0.2, 0.3])
+    snap.position[:] = -1.0
+    snap.velocity[:] = -1.0
+    np.testing.assert_array_equal(s.position, [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(s.read(2 * DT).position, [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(s.commands[-1][1].velocity, [1.0, 2.0, 3.0])
+
+    m = active(ScriptedMaster("mtm"))
+    m.read(0.0)
+    f, t = np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.0, 0.0])
+    m.write(0.0, MasterCommand(f, t, 1))
+    f[:] = 9.0
+    t[:] = 9.0
+    np.testing.assert_array_equal(m.applied_force, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(m.applied_torque, [0.1, 0.0, 0.0])
+    m.applied_force[:] = 5.0                      # a copy: the device's force stays
+    np.testing.assert_array_equal(m.last_command.force, [1.0, 2.0, 3.0])
+    ms = m.read(DT)
+    ms.position[:] = 7.0
+    np.testing.assert_array_equal(m.read(2 * DT).position, np.zeros(3))
