@@ -91,7 +91,9 @@ class MotionMapping:
 
     def _mapped(self, master_quat) -> list[float]:
         w, x, y, z = _unit4(master_quat)
-        return [a * w + b * x + c * y + d * z for a, b, c, d in self._Mf]
+        (a0, b0, c0, d0), (a1, b1, c1, d1), (a2, b2, c2, d2), (a3, b3, c3, d3) = self._Mf
+        return [a0 * w + b0 * x + c0 * y + d0 * z, a1 * w + b1 * x + c1 * y + d1 * z,
+                a2 * w + b2 * x + c2 * y + d2 * z, a3 * w + b3 * x + c3 * y + d3 * z]
 
     def capture(self, master_pos: np.ndarray, master_quat: np.ndarray,
                 slave_pos: np.ndarray, slave_quat: np.ndarray) -> None:
@@ -119,7 +121,9 @@ class MotionMapping:
         x, y, z = _floats(master_pos)
         m0, s0, k = self._p_m0f, self._p_s0f, self.scale
         dx, dy, dz = x - m0[0], y - m0[1], z - m0[2]
-        p = np.array([s0[i] + k * (a * dx + b * dy + c * dz) for i, (a, b, c) in enumerate(self._Rf)])
+        (a0, b0, c0), (a1, b1, c1), (a2, b2, c2) = self._Rf
+        p = np.array([s0[0] + k * (a0 * dx + b0 * dy + c0 * dz), s0[1] + k * (a1 * dx + b1 * dy + c1 * dz),
+                      s0[2] + k * (a2 * dx + b2 * dy + c2 * dz)])
         return p, np.array(self._mapped(master_quat))
 
     def alignment_error(self, master_quat: np.ndarray, slave_quat: np.ndarray) -> float:

@@ -569,8 +569,8 @@ class EmulatedMaster(_EmulatedStateMachine, MasterDevice):
     def _fresh_snapshot(self, now: float) -> MasterSnapshot:
         position, orientation = self._pose(now)
         b = self._buttons(now)
-        return MasterSnapshot(now, np.array(position, dtype=float).reshape(3),
-                              np.array(orientation, dtype=float).reshape(4),
+        p, q = np.array(position, dtype=float), np.array(orientation, dtype=float)   # the snapshot's own
+        return MasterSnapshot(now, p if p.shape == (3,) else p.reshape(3), q if q.shape == (4,) else q.reshape(4),
                               b.clutch, b.operator_present, b.gripper, self.state)
 
     def _invalid_snapshot(self) -> MasterSnapshot:
