@@ -126,16 +126,15 @@ def slave_fault(name: str, snap: SlaveSnapshot | None, q_cmd: np.ndarray, track:
     if snap.position.shape != q_cmd.shape or snap.velocity.shape != q_cmd.shape:
         return Fault(name, Code.SLAVE_SHAPE, f"{snap.position.shape} joint positions and {snap.velocity.shape} "
                      f"velocities, expected {q_cmd.shape}")
-    for p, c, lim_j in zip(snap.position.tolist(), q_cmd.tolist(), track.tolist()):
-        if abs(p - c) > lim_j:
-            break
-    else:
-        return None
-    err = np.abs(snap.position - q_cmd)     # a fault: the report names the worst joint
-    if (err > track).any():
-        j = int(np.argmax(err - track))
-        return Fault(name, Code.TRACKING_ERROR, f"joint {j + 1} is {err[j]:.4f} from its setpoint "
-                     f"(limit {track[j]:.4f})")
+    # the joint furthest beyond its own limit (the first of equals), if any is beyond it
+    j, worst, err_j, lim_worst = -1, 0.0, 0.0, 0.0
+    for i, (p, c, lim_j) in enumerate(zip(snap.position.tolist(), q_cmd.tolist(), track.tolist())):
+        err = abs(p - c)
+        if err > lim_j and (j < 0 or err - lim_j > worst):
+            j, worst, err_j, lim_worst = i, err - lim_j, err, lim_j
+    if j >= 0:
+        return Fault(name, Code.TRACKING_ERROR, f"joint {j + 1} is {err_j:.4f} from its setpoint "
+                     f"(limit {lim_worst:.4f})")
     return None
 
 

@@ -446,33 +446,34 @@ def test_failed_qp_step_sends_zero_force():
     assert b.state is TeleopState.FOLLOWING
 
 
-class KeepingSlave(MockSlave):
-    """A slave that keeps every command object it is handed, as given (no copy), with a copy of
-    its values at the time of the write: a driver may keep what it is handed."""
-
-    def __init__(self, *a, **kw):
-        super().__init__(*a, **kw)
-        self.kept = []
+class Keeping:
+    """Mixin for a device that keeps every command object it is handed, as given (no copy), with
+    copies of its arrays at the time of the write: a driver may keep what it is handed."""
 
     def on_write(self, now, command):
-        self.kept.append((command, command.position.copy(), command.velocity.copy()))
+        self.kept.append((command, {k: v.copy() for k in command.__slots__
+                                    if isinstance(v := getattr(command, k), np.ndarray)}))
         super().on_write(now, command)
 
-
-class KeepingMaster(ScriptedMaster):
-    def __init__(self, *a, **kw):
-        super().__init__(*a, **kw)
-        self.kept = []
-
-    def on_write(self, now, command):
-        self.kept.append((command, command.force.copy(), command.torque.copy()))
-        super().on_write(now, command)
+    def unchanged(self) -> int:
+        """Assert every kept command still holds the values it was written with; their number."""
+        for command, arrays in self.kept:
+            for k, v in arrays.items():
+                np.testing.assert_array_equal(getattr(command, k), v)
+        return len(self.kept)
 
 
-def test_commands_handed_to_devices_are_never_changed_afterwards():
-    """The bridge hands its setpoint, velocity and force arrays to the devices without copies:
-    through following, clutch, a QP hold, a fault, re-enabling and disabling, no command a device
-    kept changes after its write (a changed one would be a wrong setpoint sent later)."""
+class KeepingSlave(Keeping, MockSlave):
+    kept: list
+
+
+class KeepingMaster(Keeping, ScriptedMaster):
+    kept: list
+
+
+def _keeping_bridge(reuse_qp_buffer: bool = False):
+    """Two keeping slaves and masters on the dVRK scene; with ``reuse_qp_buffer`` the QP's result
+    hands out one solution buffer, overwritten by every step (a QP that reuses its result)."""
     sc = dvrk_scene()
     _, r0 = sc.home_targets()
     clock = SimClock(1.0)
@@ -481,27 +482,40 @@ def test_commands_handed_to_devices_are_never_changed_afterwards():
                              trajectory=(lambda t, r=r, i=i: (np.array([0.02 * math.sin(3 * t + i), 0.01 * t % 0.02, 0.0]), r)),
                              events=[(1.0, "operator_present", True), (1.6, "clutch", True), (1.8, "clutch", False)])
                for i, r in enumerate(r0)]
+    for d in (*slaves, *masters):
+        d.kept = []
     pairs = [PairConfig(f"pair{i}", m.name, i, scale=0.5) for i, m in enumerate(masters)]
     b = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=DT))
+    if reuse_qp_buffer:
+        import dataclasses
+
+        step, buf = b.qp.step, np.zeros(sum(k.n for k in sc.kins))
+
+        def reusing_step(*args):
+            res = step(*args)
+            buf[:] = res.qdot
+            return dataclasses.replace(res, qdot=buf)
+        b.qp.step = reusing_step
+    return b, slaves, masters, clock
+
+
+@pytest.mark.parametrize("reuse_qp_buffer", [False, True])
+def test_commands_handed_to_devices_are_never_changed_afterwards(reuse_qp_buffer):
+    """The bridge hands its setpoint, velocity and force arrays to the devices without copies:
+    through following, clutch, a QP hold, a fault, re-enabling and disabling, no command a device
+    kept changes after its write (a changed one would be a wrong setpoint sent later), also when
+    the QP reuses its solution buffer from step to step."""
+    b, slaves, masters, clock = _keeping_bridge(reuse_qp_buffer)
     slaves[1].inject("nan", at=2.2, duration=0.05)            # FAULT (safe state), then enable again
     runner = Runner(b, LoopConfig(period_s=DT, simulated=True), clock)
     runner.run(2.8, actions=[(1.4, lambda br: br.safe_state()), (1.9, lambda br: br.safe_state()),
                              (2.4, lambda br: br.enable()), (2.7, lambda br: br.disable())])
     codes = {e.code.value for e in b.events}
     assert {"following", "clutched", "slave_non_finite"} <= codes
-    moved = 0
-    for dev in slaves:
-        assert len(dev.kept) > 1000
-        for cmd, pos, vel in dev.kept:
-            np.testing.assert_array_equal(cmd.position, pos)
-            np.testing.assert_array_equal(cmd.velocity, vel)
-        moved += sum(not np.array_equal(a[1], b_[1]) for a, b_ in zip(dev.kept, dev.kept[1:]))
-    forces = 0
-    for dev in masters:
-        for cmd, force, torque in dev.kept:
-            np.testing.assert_array_equal(cmd.force, force)
-            np.testing.assert_array_equal(cmd.torque, torque)
-            forces += bool(force.any())
+    assert all(dev.unchanged() > 1000 for dev in (*slaves, *masters))
+    moved = sum(not np.array_equal(a[1]["velocity"], c[1]["velocity"])
+                for dev in slaves for a, c in zip(dev.kept, dev.kept[1:]))
+    forces = sum(bool(arrays["force"].any()) for dev in masters for _, arrays in dev.kept)
     assert moved > 500 and forces > 500     # the setpoints did move and forces were sent
 
 

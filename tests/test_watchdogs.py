@@ -154,6 +154,29 @@ def test_slave_fault_state_message_names_the_state():
     assert f.code is Code.SLAVE_NOT_ENABLED and OperatingState.PAUSED.value in f.message
 
 
+def test_tracking_error_names_the_joint_furthest_beyond_its_own_limit():
+    """Several joints beyond their limits: the report names the one with the largest excess over
+    its own limit (the first of equal ones), not the one with the largest error."""
+    track = np.array([0.5, 0.5, 0.05])
+    cases = [([0.6, 0.0, 0.06], "joint 1 is 0.6000 from its setpoint (limit 0.5000)"),   # 0.1 > 0.01
+             ([0.52, 0.0, 0.08], "joint 3 is 0.0800 from its setpoint (limit 0.0500)"),  # 0.03 > 0.02
+             ([0.0, -0.7, 0.3], "joint 3 is 0.3000 from its setpoint (limit 0.0500)"),   # 0.25 > 0.2
+             ([0.75, -0.75, 0.0], "joint 1 is 0.7500 from its setpoint (limit 0.5000)")]  # equal: the first
+    for d, message in cases:
+        f = WD.slave_fault("PSM1", slave(position=np.array(d)), np.zeros(3), track, NOW, LIM)
+        assert f.code is Code.TRACKING_ERROR and f.message == message, d
+    rng = np.random.default_rng(8)      # against the vector form: err > track, argmax(err - track)
+    for _ in range(2000):
+        q, cmd = rng.normal(0, 0.3, 3), rng.normal(0, 0.3, 3)
+        err = np.abs(q - cmd)
+        f = WD.slave_fault("PSM1", slave(position=q), cmd, track, NOW, LIM)
+        if (err > track).any():
+            j = int(np.argmax(err - track))
+            assert f.message == f"joint {j + 1} is {err[j]:.4f} from its setpoint (limit {track[j]:.4f})"
+        else:
+            assert f is None
+
+
 def test_tracking_error_exactly_at_the_limit_is_no_fault():
     """An error equal to the limit (exact in binary) is within it."""
     q = np.zeros(3)
@@ -196,3 +219,9 @@ def test_master_jump_is_speed_between_samples():
     assert WD.master_jump(p, NOW - 0.01, master(position=p.copy()), LJ) is None
     assert WD.master_jump(p, NOW - 0.01, master(position=p + [0.03, 0.0, 0.0]), LJ) is not None
     assert WD.master_jump(p, NOW - 0.02, master(position=p + [0.03, 0.0, 0.0]), LJ) is None
+    # every axis counts, and the distance is the Euclidean one: 30 mm along y or z in 10 ms is a
+    # jump; 18 mm in x and 24 mm in y (30 mm) is too, though each alone is below 2 m/s
+    for d in ([0.0, 0.03, 0.0], [0.0, 0.0, -0.03], [0.018, 0.024, 0.0], [0.0, 0.018, -0.024]):
+        assert WD.master_jump(p, NOW - 0.01, master(position=p + d), LJ) == \
+            "master moved 30.0 mm in 10.0 ms (3.00 m/s, limit 2 m/s)"
+    assert WD.master_jump(p.tolist(), NOW - 0.01, master(position=p + [0.009, 0.012, 0.0]), LJ) is None
