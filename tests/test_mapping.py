@@ -202,3 +202,21 @@ def test_non_finite_input_behaves_as_the_matrix_form(bad):
 def test_master_from_slave_rows_are_the_transpose():
     mp = MotionMapping(0.5, to_matrix(from_axis_angle([1, 2, 3], 0.7)))
     np.testing.assert_array_equal(np.array(mp.R_master_from_slave_rows), mp.R_master_from_slave)
+
+
+def test_angle_between_matches_scipy_and_the_numpy_form():
+    """The float angle_between against scipy's relative-rotation magnitude on random, non-unit
+    quaternions (1e-7 rad: acos near 0 loses digits, in both forms), and against numpy's
+    arccos form to 1e-12, NaN and zero norms included (NaN gives 0 there, as it did)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(12)
+    for _ in range(500):
+        a, b = rng.normal(size=4) * rng.uniform(0.2, 3), rng.normal(size=4) * rng.uniform(0.2, 3)
+        ra, rb = (Rotation.from_quat([q[1], q[2], q[3], q[0]]) for q in (a, b))
+        assert angle_between(a, b) == pytest.approx((ra.inv() * rb).magnitude(), abs=1e-7)
+        c = abs(float(np.dot(a, b))) / (np.linalg.norm(a) * np.linalg.norm(b))
+        assert angle_between(a, b) == pytest.approx(2.0 * float(np.arccos(min(1.0, c))), abs=1e-12)
+        assert angle_between(list(a), tuple(b)) == angle_between(a, b)
+    for bad in (np.array([np.nan, 0.0, 0.0, 1.0]), np.zeros(4), np.array([np.inf, 0.0, 0.0, 0.0])):
+        assert angle_between(bad, QI) == 0.0 and angle_between(QI, bad) == 0.0
