@@ -172,11 +172,12 @@ class Pair:
         # plausibility of the master stream (the bridge's watchdogs set these)
         self.seq = -1                   # last seq seen, and the bridge time it arrived
         self.arrival = 0.0
-        self.prev_position: np.ndarray | None = None
+        self.prev_position: list[float] | None = None   # m, the last fresh sample's position
         self.prev_stamp = 0.0
         self.settle = 0                 # plausible samples still needed after a jump
         self.write_failed = False       # the last force command did not reach the master
         self.why_unusable: str | None = "no data"
+        self.pose_ok = False            # this cycle's snapshot has a finite position and a usable quaternion
         # the desired tool pose moves no faster than this (m and rad per cycle)
         self.max_step = tool_speed_m_s * period_s
         self.max_turn = tool_angular_speed_rad_s * period_s
@@ -236,10 +237,12 @@ class Pair:
     def _capped(self, t: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The Cartesian speed cap: move from last cycle's desired pose towards (t, r) by at most
         ``max_step`` (m) and ``max_turn`` (rad)."""
-        d = t - self.t_d
-        n = math.sqrt(float(d @ d))
+        (x, y, z), (xd, yd, zd) = t.tolist(), self.t_d.tolist()     # plain floats: a 3-vector
+        dx, dy, dz = x - xd, y - yd, z - zd
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
         if n > self.max_step:
-            t = self.t_d + d * (self.max_step / n)
+            a = self.max_step / n
+            t = np.array([xd + dx * a, yd + dy * a, zd + dz * a])
         angle = Q.angle_between(self.r_d, r)
         if angle > self.max_turn:
             r = Q.slerp(self.r_d, r, self.max_turn / angle)
