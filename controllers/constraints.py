@@ -14,8 +14,8 @@ inequality by a positive number does not change it.
 Features are either attached to a robot (their motion enters through that robot's joints, so a
 primitive on another robot couples both robots in the centralized QP) or move on their own
 (``velocity`` / ``omega``: their motion enters through the residual zeta).
-Each constraint writes its rows into preallocated arrays; nothing is allocated per row beyond
-small temporaries.
+Each constraint writes its rows into preallocated arrays as 6-vector gradients per robot frame
+(see ``Constraint``), in plain floats; nothing is allocated per row beyond small temporaries.
 """
 from __future__ import annotations
 
@@ -84,14 +84,33 @@ class WorldLine:
         self.omega = np.asarray(self.omega, dtype=float).reshape(3)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross costs several microseconds on 3-vectors; this is the same thing, cheaper.
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+def _cross3(a, b) -> tuple[float, float, float]:
+    """a x b for 3-sequences of floats (np.cross costs several microseconds on 3-vectors)."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _point(kins, feat) -> tuple[float, float, float]:
+    """Position (floats, m) of a robot point feature."""
+    k = kins[feat.robot]
+    return k.tip_xyz if feat.frame == "tip" else k.shaft_xyz
+
+
+def frame_jacobian(k, frame: str) -> np.ndarray:
+    """The LOCAL_WORLD_ALIGNED frame Jacobian (6 x n) of a robot's 'tip' or 'shaft' frame."""
+    return k.J6 if frame == "tip" else k.J6_shaft
 
 
 # --------------------------------------------------------------------------- base class
 class Constraint:
-    """Base class: ``rows`` inequality rows ``W qdot <= w`` over the robots in ``robots``."""
+    """Base class: ``rows`` inequality rows ``W qdot <= w`` over the robots in ``robots``.
+
+    Every row is a sum over the robot frames the constraint touches (``frames``: (robot, 'tip' or
+    'shaft') pairs) of a 6-vector applied to that frame's Jacobian: ``W[r] = sum_f G_f[r] @ J6_f``
+    (kinematics module docstring). ``gradients`` writes the G_f rows, already signed for the zone
+    and divided by the row scale, together with w, the distances, slack and scale; the QP chains
+    all constraints' gradients through each robot's Jacobians in one product per robot, and
+    ``evaluate`` does the same for one constraint into dense rows (off the loop).
+    """
 
     kind = "constraint"
     rows = 1
@@ -110,6 +129,7 @@ class Constraint:
         self.cols: list[slice] = []
 
     robots: tuple[int, ...] = ()
+    frames: tuple[tuple[int, str], ...] = ()
     # Per row: whether the row's function is smooth over a control step, so that the QP's drift
     # compensation applies to it (None: every row).
     smooth_rows: tuple[bool, ...] | None = None
@@ -117,48 +137,56 @@ class Constraint:
     # repeat the distance of a reported row.
     reported_rows: tuple[int, ...] | None = None
 
-    def bind(self, cols: Sequence[slice], slack: np.ndarray | None = None, scale: np.ndarray | None = None) -> None:
-        """Called once by the QP with each robot's column slice, and views where ``evaluate``
+    def bind(self, cols: Sequence[slice], slack: np.ndarray | None = None, scale: np.ndarray | None = None,
+             grads: Sequence[np.ndarray] | None = None) -> None:
+        """Called once by the QP with each robot's column slice, and views where ``gradients``
         writes each row's slack g (>= 0 when the constraint holds; d - d_safe or d_safe - d for
-        planes, D - D_safe or D_safe - D for squared distances) and its row scale sigma."""
+        planes, D - D_safe or D_safe - D for squared distances), its row scale sigma and, per entry
+        of ``frames``, the (rows x 6) gradient block G_f."""
         self.cols = list(cols)
         self._slack = np.zeros(self.rows) if slack is None else slack
         self._scale = np.ones(self.rows) if scale is None else scale
+        self._grads = [np.zeros((self.rows, 6)) for _ in self.frames] if grads is None else list(grads)
 
     @property
     def slack(self) -> np.ndarray:
         """Per row, the slack g of the last ``evaluate`` (>= 0 when the row's constraint holds)."""
         return self._slack
 
+    def gradients(self, kins, w: np.ndarray, dist: np.ndarray) -> None:
+        """Write the gradient blocks bound by ``bind``, ``w`` and the reported distance ``dist``
+        (m) at the kinematic state ``kins`` (the control step's path)."""
+        raise NotImplementedError
+
     def evaluate(self, kins, W: np.ndarray, w: np.ndarray, dist: np.ndarray) -> None:
         """Fill ``W`` (rows x n_total, zeroed outside this constraint's robots), ``w`` and the
         reported distance ``dist`` (m) at the kinematic state ``kins``."""
-        raise NotImplementedError
+        self.gradients(kins, w, dist)
+        for robot in self.robots:
+            W[:, self.cols[robot]] = 0.0
+        for (robot, frame), G in zip(self.frames, self._grads):
+            W[:, self.cols[robot]] += G @ frame_jacobian(kins[robot], frame)
 
-    def _scalar_row(self, h: float, h_safe: float, zeta: float, scale: float,
-                    W: np.ndarray, w: np.ndarray) -> None:
-        """Finish one row whose J_h has been written into W[0] (unscaled)."""
+    def _scalar_row(self, h: float, h_safe: float, zeta: float, scale: float, w: np.ndarray) -> float:
+        """w, slack and scale of a one-row constraint; returns the factor (-1/scale restricted,
+        1/scale safe) that turns the row's unscaled gradient dh into its G rows."""
         zeta_safe = zeta - self.d_safe_rate_h(h_safe)
         self._scale[0] = scale
         if self.zone == RESTRICTED:
-            W[0] *= -1.0 / scale
             w[0] = (self.eta_d * (h - h_safe) + zeta_safe) / scale
             self._slack[0] = h - h_safe
-        else:
-            W[0] *= 1.0 / scale
-            w[0] = (self.eta_d * (h_safe - h) - zeta_safe) / scale
-            self._slack[0] = h_safe - h
+            return -1.0 / scale
+        w[0] = (self.eta_d * (h_safe - h) - zeta_safe) / scale
+        self._slack[0] = h_safe - h
+        return 1.0 / scale
 
     def d_safe_rate_h(self, h_safe: float) -> float:
         return 0.0 if self.d_safe_rate == 0.0 else 2.0 * self.d_safe * self.d_safe_rate
 
 
-def _point(kins, feat):
-    """Value, frame Jacobian of a robot point feature."""
-    k = kins[feat.robot]
-    if feat.frame == "tip":
-        return k.t, k.J6
-    return k.shaft_p, k.J6_shaft
+def _row_scale(d: float, d_safe: float) -> float:
+    """Row scale of a squared-distance row: 2 max(d, d_safe, ROW_SCALE_FLOOR)."""
+    return 2.0 * max(d, d_safe, ROW_SCALE_FLOOR)
 
 
 # --------------------------------------------------------------------------- point-plane
@@ -167,7 +195,8 @@ class PointPlane(Constraint):
 
     Restricted zone (the default): the point stays on the side the normal points to, at least
     d_safe away. A cuboid is six such planes with inward normals. Planes may translate with
-    ``plane_velocity`` (residual zeta = -n . v).
+    ``plane_velocity`` (residual zeta = -n . v). The normals are fixed at construction (their
+    gradient rows, -n or n, are written once at ``bind``); offsets ``c`` may change between steps.
     """
 
     kind = "point_plane"
@@ -186,13 +215,20 @@ class PointPlane(Constraint):
         self.rows = len(self.N)
         self.point = point
         self.robots = (point.robot,)
+        self.frames = ((point.robot, point.frame),)
         self._N = np.ascontiguousarray(self.N)
-        self._negN = -self._N
         self.plane_velocity = np.zeros((self.rows, 3))
         if plane_names is None:
             plane_names = [f"{i}" for i in range(self.rows)]
         # a plane named None is the constraint's own name (one plane, as a workcell file names it)
         self.names = [name if p is None else f"{name}/{p}" for p in plane_names]
+
+    def bind(self, cols, slack=None, scale=None, grads=None) -> None:
+        super().bind(cols, slack, scale, grads)
+        G = self._grads[0]
+        G[:] = 0.0
+        G[:, :3] = -self._N if self.zone == RESTRICTED else self._N   # d_dot = n . v_point
+        self._scale[:] = 1.0
 
     @property
     def plane_velocity(self) -> np.ndarray:
@@ -206,30 +242,26 @@ class PointPlane(Constraint):
         self._zeta = -np.einsum("ij,ij->i", self.N, self._plane_velocity)
         self._moving = bool(self._zeta.any())
 
-    def evaluate(self, kins, W, w, dist):
-        x, J6 = _point(kins, self.point)
-        d = self._N @ x
-        d -= self.c
-        dist[:] = d
-        cols = self.cols[self.point.robot]
-        d -= self.d_safe
+    def gradients(self, kins, w, dist):
+        np.dot(self._N, _point(kins, self.point), out=dist)
+        dist -= self.c
+        g = self._slack
         if self.zone == RESTRICTED:
-            self._slack[:] = d
-        else:
-            np.negative(d, out=self._slack)
-        d *= self.eta_d
-        if self.zone == RESTRICTED:
-            W[:, cols] = self._negN @ J6[:3]
-            w[:] = d
+            # -n.J qdot <= eta_d (d - d_safe) + zeta - d_safe_dot
+            np.subtract(dist, self.d_safe, out=g)
+            np.multiply(g, self.eta_d, out=w)
             if self._moving:
                 w += self._zeta
+            if self.d_safe_rate:
+                w -= self.d_safe_rate
         else:
-            W[:, cols] = self._N @ J6[:3]
-            np.negative(d, out=w)
+            # n.J qdot <= eta_d (d_safe - d) - zeta + d_safe_dot
+            np.subtract(self.d_safe, dist, out=g)
+            np.multiply(g, self.eta_d, out=w)
             if self._moving:
                 w -= self._zeta
-        if self.d_safe_rate:  # zeta_safe = zeta - d_safe_dot (a growing d_safe tightens a restricted zone)
-            w += -self.d_safe_rate if self.zone == RESTRICTED else self.d_safe_rate
+            if self.d_safe_rate:
+                w += self.d_safe_rate
 
 
 # --------------------------------------------------------------------------- squared distances
@@ -241,25 +273,24 @@ class PointPoint(Constraint):
     def __init__(self, name, a: RobotPoint, b, zone=RESTRICTED, d_safe=0.0, eta_d=1.0):
         super().__init__(name, zone, d_safe, eta_d)
         self.a, self.b = a, b
-        self.robots = tuple(f.robot for f in (a, b) if isinstance(f, RobotPoint))
+        self.robots = tuple(dict.fromkeys(f.robot for f in (a, b) if isinstance(f, RobotPoint)))
+        self.frames = tuple((f.robot, f.frame) for f in (a, b) if isinstance(f, RobotPoint))
 
-    def evaluate(self, kins, W, w, dist):
-        xa, Ja = _point(kins, self.a)
-        if isinstance(self.b, RobotPoint):
-            xb, Jb = _point(kins, self.b)
-        else:
-            xb, Jb = self.b.position, None
-        D, g = geometry.point_point(xa, xb)
+    def gradients(self, kins, w, dist):
+        ax, ay, az = _point(kins, self.a)
+        robot_b = isinstance(self.b, RobotPoint)
+        bx, by, bz = _point(kins, self.b) if robot_b else self.b.position.tolist()
+        dx, dy, dz = ax - bx, ay - by, az - bz
+        D = dx * dx + dy * dy + dz * dz
         d = geometry.sqrt_safe(D)
         dist[0] = d
-        row = W[0]
-        row[self.cols[self.a.robot]] += g @ Ja[:3]
-        zeta = 0.0
-        if Jb is not None:
-            row[self.cols[self.b.robot]] -= g @ Jb[:3]
-        else:
-            zeta = -float(g @ self.b.velocity)
-        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, ROW_SCALE_FLOOR), W, w)
+        # dD/dxa = 2 delta = -dD/dxb
+        zeta = 0.0 if robot_b else -2.0 * (dx * self.b.velocity[0] + dy * self.b.velocity[1]
+                                           + dz * self.b.velocity[2])
+        c = 2.0 * self._scalar_row(D, self.d_safe ** 2, zeta, _row_scale(d, self.d_safe), w)
+        self._grads[0][0] = (c * dx, c * dy, c * dz, 0.0, 0.0, 0.0)
+        if robot_b:
+            self._grads[1][0] = (-c * dx, -c * dy, -c * dz, 0.0, 0.0, 0.0)
 
 
 class PointLine(Constraint):
@@ -273,60 +304,48 @@ class PointLine(Constraint):
         super().__init__(name, zone, d_safe, eta_d)
         self.point, self.line = point, line
         self.robots = tuple(sorted({f.robot for f in (point, line) if isinstance(f, (RobotPoint, RobotShaft))}))
-        self._entry_sphere = isinstance(point, WorldPoint) and isinstance(line, RobotShaft)
-        self._g6 = np.zeros(6)
+        frames = []
+        if isinstance(point, RobotPoint):
+            frames.append((point.robot, point.frame))
+        if isinstance(line, RobotShaft):
+            frames.append((line.robot, "shaft"))
+        self.frames = tuple(frames)
 
-    def _evaluate_entry(self, kins, W, w, dist):
-        """World point vs robot shaft (the entry sphere) in plain floats: one Jacobian product."""
-        k = kins[self.line.robot]
-        x0, x1, x2 = self.point.position.tolist()
-        p0, p1, p2 = k.shaft_p.tolist()
-        u0, u1, u2 = k.shaft_u.tolist()
-        v0, v1, v2 = x0 - p0, x1 - p1, x2 - p2
-        vu = v0 * u0 + v1 * u1 + v2 * u2
-        w0, w1, w2 = v0 - vu * u0, v1 - vu * u1, v2 - vu * u2
-        D = w0 * w0 + w1 * w1 + w2 * w2
-        d = math.sqrt(D)
-        dist[0] = d
-        # dD/dp = -2w, dD/du = -2 vu w -> angular part u x dD/du = -2 vu (u x w)
-        c = -2.0 * vu
-        g6 = self._g6
-        g6[0], g6[1], g6[2] = -2.0 * w0, -2.0 * w1, -2.0 * w2
-        g6[3] = c * (u1 * w2 - u2 * w1)
-        g6[4] = c * (u2 * w0 - u0 * w2)
-        g6[5] = c * (u0 * w1 - u1 * w0)
-        v0_, v1_, v2_ = self.point.velocity.tolist()
-        zeta = 2.0 * (w0 * v0_ + w1 * v1_ + w2 * v2_)
-        W[0, self.cols[self.line.robot]] = g6 @ k.J6_shaft
-        self._scalar_row(D, self.d_safe * self.d_safe, zeta, 2.0 * max(d, self.d_safe, ROW_SCALE_FLOOR), W, w)
-
-    def evaluate(self, kins, W, w, dist):
-        if self._entry_sphere:
-            return self._evaluate_entry(kins, W, w, dist)
-        if isinstance(self.point, RobotPoint):
-            x, Jx = _point(kins, self.point)
-            vx = None
-        else:
-            x, Jx, vx = self.point.position, None, self.point.velocity
-        if isinstance(self.line, RobotShaft):
+    def gradients(self, kins, w, dist):
+        robot_point = isinstance(self.point, RobotPoint)
+        robot_line = isinstance(self.line, RobotShaft)
+        x = _point(kins, self.point) if robot_point else self.point.position.tolist()
+        if robot_line:
             k = kins[self.line.robot]
-            p, u, Jl = k.shaft_p, k.shaft_u, k.J6_shaft
+            p, u = k.shaft_xyz, k.shaft_dir
         else:
-            p, u, Jl = self.line.point, self.line.direction, None
-        D, g_x, g_u = geometry.point_line(x, p, u)
+            p, u = self.line.point.tolist(), self.line.direction.tolist()
+        # D = |w|^2, w = v - (v.u) u, v = x - p: dD/dx = 2w = -dD/dp, dD/du = -2 (v.u) w, and
+        # du/dt = omega x u, so the angular part of a robot line's gradient is u x dD/du
+        v0, v1, v2 = x[0] - p[0], x[1] - p[1], x[2] - p[2]
+        vu = v0 * u[0] + v1 * u[1] + v2 * u[2]
+        w0, w1, w2 = v0 - vu * u[0], v1 - vu * u[1], v2 - vu * u[2]
+        D = w0 * w0 + w1 * w1 + w2 * w2
         d = geometry.sqrt_safe(D)
         dist[0] = d
-        row = W[0]
+        gx = (2.0 * w0, 2.0 * w1, 2.0 * w2)
+        gu = (-2.0 * vu * w0, -2.0 * vu * w1, -2.0 * vu * w2)
         zeta = 0.0
-        if Jx is not None:
-            row[self.cols[self.point.robot]] += g_x @ Jx[:3]
-        else:
-            zeta += float(g_x @ vx)
-        if Jl is not None:
-            row[self.cols[self.line.robot]] += -g_x @ Jl[:3] + _cross(u, g_u) @ Jl[3:]
-        else:
-            zeta += float(-g_x @ self.line.velocity + g_u @ _cross(self.line.omega, u))
-        self._scalar_row(D, self.d_safe ** 2, zeta, 2.0 * max(d, self.d_safe, ROW_SCALE_FLOOR), W, w)
+        if not robot_point:
+            vx = self.point.velocity.tolist()
+            zeta += gx[0] * vx[0] + gx[1] * vx[1] + gx[2] * vx[2]
+        if not robot_line:
+            vl, om = self.line.velocity.tolist(), self.line.omega.tolist()
+            du = _cross3(om, u)
+            zeta += -(gx[0] * vl[0] + gx[1] * vl[1] + gx[2] * vl[2]) + gu[0] * du[0] + gu[1] * du[1] + gu[2] * du[2]
+        c = self._scalar_row(D, self.d_safe * self.d_safe, zeta, _row_scale(d, self.d_safe), w)
+        f = 0
+        if robot_point:
+            self._grads[0][0] = (c * gx[0], c * gx[1], c * gx[2], 0.0, 0.0, 0.0)
+            f = 1
+        if robot_line:
+            a0, a1, a2 = _cross3(u, gu)
+            self._grads[f][0] = (-c * gx[0], -c * gx[1], -c * gx[2], c * a0, c * a1, c * a2)
 
 
 def entry_sphere(name: str, robot: int, center, radius: float, eta_d: float = 1.0) -> PointLine:
@@ -358,80 +377,84 @@ class LineLine(Constraint):
         super().__init__(name, zone, d_safe, eta_d)
         self.a, self.b = a, b
         self.robots = tuple(sorted({f.robot for f in (a, b) if isinstance(f, RobotShaft)}))
+        self.frames = tuple((f.robot, "shaft") for f in (a, b) if isinstance(f, RobotShaft))
         self.names = [name + br for br in self.BRANCHES]
         # the interior branch appears and disappears (it is not one smooth function of q over a
         # step): no drift compensation on it; the end branches are smooth (C1, bounded curvature)
         self.smooth_rows = (False, True, True, True, True)
         self.reported_rows = (0,)
-        self._ga = np.zeros((self.rows, 6))
-        self._gb = np.zeros((self.rows, 6))
 
     @staticmethod
     def _line(kins, f):
         if isinstance(f, RobotShaft):
             k = kins[f.robot]
-            return k.shaft_p, k.shaft_u, -k.shaft_length, 0.0, k.J6_shaft
-        return f.point, f.direction, f.lo, f.hi, None
+            return k.shaft_xyz, k.shaft_dir, -k.shaft_length, 0.0
+        return f.point.tolist(), f.direction.tolist(), f.lo, f.hi
 
-    def evaluate(self, kins, W, w, dist):
-        p1, u1, lo1, hi1, J1 = self._line(kins, self.a)
-        p2, u2, lo2, hi2, J2 = self._line(kins, self.b)
+    def gradients(self, kins, w, dist):
+        p1, u1, lo1, hi1 = self._line(kins, self.a)
+        p2, u2, lo2, hi2 = self._line(kins, self.b)
+        robot_a, robot_b = isinstance(self.a, RobotShaft), isinstance(self.b, RobotShaft)
         branches = geometry.segment_branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2)
         d = geometry.sqrt_safe(min(br[2] for br in branches))
         dist[:] = d
         ds = self.d_safe
         h_safe = ds * ds
         rate_h = self.d_safe_rate_h(h_safe)
-        ga, gb = self._ga, self._gb
-        ux, uy, uz = u1.tolist()
-        vx, vy, vz = u2.tolist()
-        rx, ry, rz = (p1 - p2).tolist()
+        ux, uy, uz = u1
+        vx, vy, vz = u2
+        rx, ry, rz = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
         restricted = self.zone == RESTRICTED
-        zetas = [0.0] * self.rows
-        for r, (s, t, D) in enumerate(branches):
+        moving = not (robot_a and robot_b)
+        if moving:
+            va, oa = (None, None) if robot_a else (self.a.velocity.tolist(), self.a.omega.tolist())
+            vb, ob = (None, None) if robot_b else (self.b.velocity.tolist(), self.b.omega.tolist())
+        ga, gb, ws, slack, scales = [], [], [], [], []
+        for s, t, D in branches:
             if D == math.inf:  # no interior pair: a row that cannot bind
-                ga[r] = 0.0
-                gb[r] = 0.0
-                w[r] = INACTIVE_ROW_BOUND
-                self._scale[r] = 1.0
-                self._slack[r] = INACTIVE_ROW_BOUND
+                ga.append((0.0,) * 6)
+                gb.append((0.0,) * 6)
+                ws.append(INACTIVE_ROW_BOUND)
+                slack.append(INACTIVE_ROW_BOUND)
+                scales.append(1.0)
                 continue
             gx = 2.0 * (rx + s * ux - t * vx)
             gy = 2.0 * (ry + s * uy - t * vy)
             gz = 2.0 * (rz + s * uz - t * vz)
-            scale = 2.0 * max(math.sqrt(D), ds, ROW_SCALE_FLOOR)
+            scale = _row_scale(math.sqrt(D), ds)
             sign = (-1.0 if restricted else 1.0) / scale
             # dD = g.(dp1 + s du1) - g.(dp2 + t du2), du = omega x u: the angular part is s (u x g)
-            ga[r, 0], ga[r, 1], ga[r, 2] = sign * gx, sign * gy, sign * gz
-            ga[r, 3] = sign * s * (uy * gz - uz * gy)
-            ga[r, 4] = sign * s * (uz * gx - ux * gz)
-            ga[r, 5] = sign * s * (ux * gy - uy * gx)
-            gb[r, 0], gb[r, 1], gb[r, 2] = -sign * gx, -sign * gy, -sign * gz
-            gb[r, 3] = -sign * t * (vy * gz - vz * gy)
-            gb[r, 4] = -sign * t * (vz * gx - vx * gz)
-            gb[r, 5] = -sign * t * (vx * gy - vy * gx)
-            zeta = 0.0
-            if J1 is None:  # a world segment moving on its own: its motion enters through zeta
-                zeta += float(ga[r, :3] @ self.a.velocity + ga[r, 3:] @ self.a.omega)
-            if J2 is None:
-                zeta += float(gb[r, :3] @ self.b.velocity + gb[r, 3:] @ self.b.omega)
-            zetas[r] = zeta
-            self._scale[r] = scale
+            a = (sign * gx, sign * gy, sign * gz, sign * s * (uy * gz - uz * gy),
+                 sign * s * (uz * gx - ux * gz), sign * s * (ux * gy - uy * gx))
+            b = (-sign * gx, -sign * gy, -sign * gz, -sign * t * (vy * gz - vz * gy),
+                 -sign * t * (vz * gx - vx * gz), -sign * t * (vx * gy - vy * gx))
+            ga.append(a)
+            gb.append(b)
+            # rows are signed for the zone and divided by the scale: W = sign*g @ J, and the
+            # residual zeta of a segment moving on its own moves to the right-hand side as
+            # -(signed zeta)
+            z = 0.0
+            if moving:
+                if va is not None:
+                    z += a[0] * va[0] + a[1] * va[1] + a[2] * va[2] + a[3] * oa[0] + a[4] * oa[1] + a[5] * oa[2]
+                if vb is not None:
+                    z += b[0] * vb[0] + b[1] * vb[1] + b[2] * vb[2] + b[3] * ob[0] + b[4] * ob[1] + b[5] * ob[2]
+            scales.append(scale)
             if restricted:
-                w[r] = (self.eta_d * (D - h_safe) - rate_h) / scale
-                self._slack[r] = D - h_safe
+                ws.append((self.eta_d * (D - h_safe) - rate_h) / scale - z)
+                slack.append(D - h_safe)
             else:
-                w[r] = (self.eta_d * (h_safe - D) + rate_h) / scale
-                self._slack[r] = h_safe - D
-        # rows were written already divided by the scale and signed for the zone: W = sign*g @ J,
-        # and zeta (unscaled) moves to the right-hand side as -sign*scale*zeta/scale = -(signed zeta)
-        if J1 is not None:
-            W[:, self.cols[self.a.robot]] += ga @ J1
-        if J2 is not None:
-            W[:, self.cols[self.b.robot]] += gb @ J2
-        for r, z in enumerate(zetas):
-            if z:
-                w[r] -= z
+                ws.append((self.eta_d * (h_safe - D) + rate_h) / scale - z)
+                slack.append(h_safe - D)
+        w[:] = ws
+        self._slack[:] = slack
+        self._scale[:] = scales
+        f = 0
+        if robot_a:
+            self._grads[0][:] = ga
+            f = 1
+        if robot_b:
+            self._grads[f][:] = gb
 
 
 def shaft_shaft(name: str, robot_a: int, robot_b: int, d_safe: float, eta_d: float = 1.0) -> LineLine:

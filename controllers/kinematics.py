@@ -10,6 +10,12 @@ refreshes, in place, everything the controller needs at configuration q (world f
 - shaft: distal end ``shaft_p``, unit distal direction ``shaft_u``, its frame Jacobian ``J6_shaft``;
   the shaft occupies ``shaft_p + s*shaft_u`` for s in [-shaft_length, 0].
 
+For the control step the same numbers are kept as plain floats (``tip_xyz``, ``quat``,
+``shaft_xyz``, ``shaft_dir``: tuples), read once per update from one placement per frame; the
+arrays ``t``, ``R``, ``r``, ``shaft_p``, ``shaft_u`` are built from them on first use after each
+update (fresh arrays: a caller may keep one across updates). A shaft frame with the tip's
+placement (the infant arm: the tip is the shaft end) is computed once.
+
 For any robot-attached feature the gradient of a distance can be written as a 6-vector applied to a
 frame Jacobian: a point at the frame origin with gradient g gives ``[g, 0] @ J6``; the frame's z axis
 u with gradient g_u gives ``[0, u x g_u] @ J6`` (because du/dt = omega x u).
@@ -22,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import models
-from .quaternion import from_rotation, haminus4
+from .quaternion import from_rotation, haminus4, quat_from_rotation_floats
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -69,14 +75,13 @@ class RobotKinematics:
         self.shaft_id = model.getFrameId(spec.shaft_frame) if self.has_shaft else self.tip_id
         self.shaft_length = float(spec.shaft_length or 0.0)
         self.shaft_radius = float(spec.shaft_radius or 0.0)
+        # one placement for both frames when the shaft frame is the tip frame or coincides with it
+        ft, fs = model.frames[self.tip_id], model.frames[self.shaft_id]
+        self.shared_frame = bool(ft.parentJoint == fs.parentJoint and
+                                 np.array_equal(ft.placement.homogeneous, fs.placement.homogeneous))
         self.q = np.zeros(self.n)
-        self.t = np.zeros(3)
-        self.R = np.eye(3)
-        self.r = np.array([1.0, 0.0, 0.0, 0.0])
         self.J6 = np.zeros((6, self.n))
         self.J6_shaft = self.J6
-        self.shaft_p = np.zeros(3)
-        self.shaft_u = np.array([0.0, 0.0, 1.0])
         self.update(np.clip(np.zeros(self.n), self.q_min, self.q_max))
 
     def clone(self) -> "RobotKinematics":
@@ -99,27 +104,61 @@ class RobotKinematics:
         """Recompute pose, Jacobians and shaft at q (must be finite; the caller checks)."""
         m, d = self.model, self.data
         self.q[:] = q
-        if self.shaft_id == self.tip_id:
+        if self.shared_frame:
             # one frame: pinocchio's single-frame path (forward kinematics + that frame's Jacobian)
-            self.J6 = pin.computeFrameJacobian(m, d, self.q, self.tip_id, _LWA)
-            M = pin.updateFramePlacement(m, d, self.tip_id)
-            self.J6_shaft = self.J6
-            Ms = M
+            self.J6 = self.J6_shaft = pin.computeFrameJacobian(m, d, self.q, self.tip_id, _LWA)
+            H = Hs = pin.updateFramePlacement(m, d, self.tip_id).homogeneous.tolist()
         else:
             pin.computeJointJacobians(m, d, self.q)
-            M = pin.updateFramePlacement(m, d, self.tip_id)
-            Ms = pin.updateFramePlacement(m, d, self.shaft_id)
+            H = pin.updateFramePlacement(m, d, self.tip_id).homogeneous.tolist()
+            Hs = pin.updateFramePlacement(m, d, self.shaft_id).homogeneous.tolist()
             self.J6 = pin.getFrameJacobian(m, d, self.tip_id, _LWA)
             self.J6_shaft = pin.getFrameJacobian(m, d, self.shaft_id, _LWA)
-        # the placements returned above are fresh copies: no aliasing with the next update
-        self.t = M.translation.copy()
-        self.R = M.rotation.copy()
+        # (the Jacobians returned above are fresh arrays: no aliasing with the next update)
+        (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = H
+        self._rot = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
+        self.tip_xyz = (tx, ty, tz)
         # not pin.Quaternion(R): with pinocchio 4.1 / eigenpy 3.13 it leaks 80 B per call when R is
-        # a C-ordered array, as here (measured; a Fortran-ordered R does not leak). from_rotation
-        # gives the same quaternion, bit for bit and in the same hemisphere.
-        self.r = from_rotation(self.R)
-        self.shaft_p = Ms.translation.copy()
-        self.shaft_u = Ms.rotation[:, 2].copy()
+        # a C-ordered array (measured). This gives the same quaternion, bit for bit, same hemisphere.
+        self.quat = quat_from_rotation_floats(self._rot)
+        self.shaft_xyz = (Hs[0][3], Hs[1][3], Hs[2][3])
+        self.shaft_dir = (Hs[0][2], Hs[1][2], Hs[2][2])
+        self._t = self._R = self._r = self._sp = self._su = None
+
+    @property
+    def t(self) -> np.ndarray:
+        """(3,) tip translation, m (world)."""
+        if self._t is None:
+            self._t = np.array(self.tip_xyz)
+        return self._t
+
+    @property
+    def R(self) -> np.ndarray:
+        """(3, 3) tip rotation (world)."""
+        if self._R is None:
+            self._R = np.array(self._rot)
+        return self._R
+
+    @property
+    def r(self) -> np.ndarray:
+        """(4,) tip orientation, unit quaternion (w, x, y, z) as pinocchio.Quaternion(R) gives it."""
+        if self._r is None:
+            self._r = np.array(self.quat)
+        return self._r
+
+    @property
+    def shaft_p(self) -> np.ndarray:
+        """(3,) distal shaft end, m (world)."""
+        if self._sp is None:
+            self._sp = np.array(self.shaft_xyz)
+        return self._sp
+
+    @property
+    def shaft_u(self) -> np.ndarray:
+        """(3,) unit shaft direction, distal (world)."""
+        if self._su is None:
+            self._su = np.array(self.shaft_dir)
+        return self._su
 
     def rotation_jacobian(self) -> np.ndarray:
         """J_r (4,n): d vec4(r)/dt = 0.5 * omega * r  =>  J_r = 0.5 * haminus4(r)[:, 1:] @ J_w."""

@@ -44,6 +44,9 @@ DRIFT_CURVATURE_BOUND = 10.0
 # A joint displacement between two steps longer than this many periods at full joint speed is a
 # jump (a re-enable that re-captured the setpoint), not a step: no drift compensation across it.
 JUMP_PERIODS = 1.5
+SOLVERS = ("osqp", "daqp")
+# DAQP exit flags (daqp's documentation): 1 optimal, 2 soft optimal; failures by name
+_DAQP_STATUS = {-1: "infeasible", -3: "unbounded", -4: "max_iterations", -7: "time_limit"}
 _STATUS_NAMES = {-1: "fallback_failed", _S.OSQP_PRIMAL_INFEASIBLE: "infeasible", _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
                  _S.OSQP_DUAL_INFEASIBLE: "unbounded", _S.OSQP_DUAL_INFEASIBLE_INACCURATE: "unbounded",
                  _S.OSQP_MAX_ITER_REACHED: "max_iterations", _S.OSQP_TIME_LIMIT_REACHED: "time_limit",
@@ -55,10 +58,15 @@ def rotation_term(r: np.ndarray, r_d: np.ndarray) -> tuple[float, list[float], f
 
     With r~ = r* r_d + sigma (sigma = -1 when r and r_d are on the same hemisphere), and
     haminus4(b)^T a = a b* for unit b, J_r~^T r~ = J_w^T (0.5 sigma vec3(r_d r*)).
-    Plain floats: a few dozen flops are cheaper than numpy calls on 4-vectors.
     """
-    a0, a1, a2, a3 = r_d.tolist()
-    b0, b1, b2, b3 = r.tolist()
+    return rotation_term_floats(r.tolist(), r_d.tolist())
+
+
+def rotation_term_floats(r, r_d) -> tuple[float, list[float], float]:
+    """``rotation_term`` on quaternions given as 4 plain floats each (w, x, y, z): a few dozen
+    flops are cheaper than numpy calls on 4-vectors."""
+    a0, a1, a2, a3 = r_d
+    b0, b1, b2, b3 = r
     dot = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
     sigma = -1.0 if dot >= 0.0 else 1.0
     # vec3(r_d * conj(r)) = -a0 b_v + b0 a_v - a_v x b_v
@@ -107,8 +115,13 @@ class QPConfig:
     fallback_cycles: int = 20               # after a fallback, DAQP directly for this many cycles
     dt: float = 0.001                       # s, control period (for the drift compensation)
     drift_compensation: bool = True         # tighten each VFI row by last step's linearisation drift
+    # "osqp" (default): OSQP, with the DAQP fallback; "daqp": DAQP's warm-started model solves
+    # every step (OSQP unused; no fallback: a DAQP failure holds)
+    solver: str = "osqp"
 
     def validate(self, n_robots: int) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if not 0.0 <= self.alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
         validate_beta(self.beta)
@@ -150,7 +163,7 @@ class QPResult:
     scaled: float = 1.0                     # 1 unless the certification step scaled qdot back
     translation_error: np.ndarray = field(default_factory=lambda: np.zeros(0))  # m, per robot
     rotation_error: np.ndarray = field(default_factory=lambda: np.zeros(0))     # rad, per robot
-    solver: str = "osqp"                    # "daqp" when the fallback produced the solution
+    solver: str = "osqp"                    # "daqp" when DAQP (fallback or primary) produced it
 
 
 class TeleopQP:
@@ -171,7 +184,8 @@ class TeleopQP:
         self._sparsity_and_solver()
 
     def _objective_setup(self) -> None:
-        """Set-up 1: columns per robot, robot weights, Lambda^2 and the J6 row weights."""
+        """Set-up 1: columns per robot, robot weights, Lambda^2 and the stacked, pre-scaled
+        Jacobian S with P = S^T S + diag(w Lambda^2) and f = S^T v (see ``_assemble_objective``)."""
         config = self.config
         sizes = [k.n for k in self.kins]
         self.col0 = np.cumsum([0] + sizes)
@@ -182,101 +196,142 @@ class TeleopQP:
         if len(lam) != self.N or any(len(l) != s for l, s in zip(lam, sizes)):
             raise ValueError("lambdas must give one value per joint of each robot")
         self.lam2 = [np.asarray(l, dtype=float) ** 2 for l in lam]
-        a = config.alpha
-        # J6 rows [J_t; J_w] weights: alpha J_t^T J_t + (1 - alpha) J_r~^T J_r~ = J6^T diag(row_w) J6
-        self._row_w_col = np.array([a, a, a] + [(1.0 - a) / 4.0] * 3)[:, None]
-        self._wlam2 = [w * l2 for w, l2 in zip(self.weights, self.lam2)]
-        self.f = np.zeros(self.n)
-        self._v6 = np.zeros(6)
-        self._Pblocks: list = [None] * self.N
+        a, eta = float(config.alpha), float(config.eta)
+        w = [float(x) for x in self.weights]
+        # w_i (alpha J_t^T J_t + (1 - alpha) J_r~^T J_r~) = S_i^T S_i with S_i = diag(c_i) J6_i,
+        # c_i = sqrt(w_i alpha) on the linear rows, sqrt(w_i (1 - alpha) / 4) on the angular rows
+        # (J_r~^T J_r~ = J_w^T J_w / 4); and f_i = S_i^T v_i with v_i = eta [sqrt(w_i alpha) t~;
+        # 2 sqrt(w_i (1 - alpha)) g] (g from ``rotation_term``), so that c v = w eta [alpha t~; (1 - alpha) g].
+        self._c6 = [np.array([math.sqrt(wi * a)] * 3 + [0.5 * math.sqrt(wi * (1.0 - a))] * 3)[:, None] for wi in w]
+        self._vt = [eta * math.sqrt(wi * a) for wi in w]
+        self._vr = [2.0 * eta * math.sqrt(wi * (1.0 - a)) for wi in w]
+        self._S = np.zeros((6 * self.N, self.n))
+        self._S_blocks = [self._S[6 * i:6 * i + 6, s] for i, s in enumerate(self.cols)]
+        self._v = np.zeros(6 * self.N)
+        self._P_full = np.zeros((self.n, self.n))   # S^T S (without Lambda), dense
+        self._lam_diag = np.concatenate([wi * l2 for wi, l2 in zip(w, self.lam2)]) if self.n else np.zeros(0)
         self._P_dense = np.zeros((self.n, self.n))
 
     def _row_layout(self, constraints) -> None:
-        """Set-up 2: the VFI rows (each constraint bound to its slice of W, w, slack and scale)
-        and the drift-compensation state."""
+        """Set-up 2: the VFI rows (each constraint bound to its slice of w, slack, scale and to its
+        gradient blocks, per robot one block column per frame Jacobian) and the drift state."""
         config = self.config
         self.joint_limits = [c for c in constraints if isinstance(c, JointLimits)]
         self.constraints = [c for c in constraints if not isinstance(c, JointLimits)]
-        m_rows = np.cumsum([0] + [c.rows for c in self.constraints])
-        self._slack = np.zeros(int(m_rows[-1]))
-        self._scale = np.ones(int(m_rows[-1]))
-        for i, c in enumerate(self.constraints):
-            c.bind(self.cols, self._slack[m_rows[i]:m_rows[i + 1]], self._scale[m_rows[i]:m_rows[i + 1]])
         self.m = sum(c.rows for c in self.constraints)
         self.row0 = np.cumsum([0] + [c.rows for c in self.constraints])
+        self._slack = np.zeros(self.m)
+        self._scale = np.ones(self.m)
+        # W, with one constant 1 kept just past its entries: A's data (W's pattern entries and the
+        # identity rows) is one gather from this buffer (see _sparsity_and_solver)
+        self._W_ext = np.zeros(self.m * self.n + 1)
+        self._W_ext[-1] = 1.0
+        self.W = self._W_ext[:self.m * self.n].reshape(self.m, self.n)
+        self.w = np.zeros(self.m)
+        self.dist = np.zeros(self.m)
+        # Per robot, the frames whose Jacobians its rows chain through ('tip', 'shaft'; a shaft with
+        # the tip's placement is the tip), stacked: W[:, cols_i] = G_i @ [J_f1; J_f2; ...]. A
+        # constraint that uses one frame twice (a point of a robot against its own shaft) gets a
+        # second block for it, so no two gradient views of one constraint alias.
+        self._slots: list[list[str]] = [[] for _ in self.kins]
+        placed = []
+        for c in self.constraints:
+            used: set[tuple[int, int]] = set()
+            where = []
+            for robot, frame in c.frames:
+                key = "tip" if frame == "tip" or self.kins[robot].shared_frame else "shaft"
+                slots = self._slots[robot]
+                j = next((j for j, sk in enumerate(slots) if sk == key and (robot, j) not in used), None)
+                if j is None:
+                    slots.append(key)
+                    j = len(slots) - 1
+                used.add((robot, j))
+                where.append((robot, j))
+            placed.append(where)
+        self._G = [np.zeros((self.m, 6 * len(sl))) for sl in self._slots]
+        self._rowviews = []
+        for i, c in enumerate(self.constraints):
+            r0, r1 = int(self.row0[i]), int(self.row0[i + 1])
+            grads = [self._G[robot][r0:r1, 6 * j:6 * j + 6] for robot, j in placed[i]]
+            c.bind(self.cols, self._slack[r0:r1], self._scale[r0:r1], grads)
+            self._rowviews.append((c, self.w[r0:r1], self.dist[r0:r1]))
+        self._chain = [(i, self._G[i], self.W[:, s], sl) for i, (s, sl) in enumerate(zip(self.cols, self._slots)) if sl]
         self.names: list[str] = [nm for c in self.constraints for nm in c.names]
         self.kinds: list[str] = [c.kind for c in self.constraints for _ in range(c.rows)]
         self.d_safe = np.array([c.d_safe for c in self.constraints for _ in range(c.rows)])
-        # Per-row slack and scale written by the constraints (for the drift compensation).
         self._one_minus_eta_dt = 1.0 - config.dt * np.array([c.eta_d for c in self.constraints
                                                                for _ in range(c.rows)])
         self._drift_a = np.zeros((self.m, self.n))   # sigma * W of the previous step
         self._drift_b = np.zeros(self.m)             # predicted slack terms of the previous step
         self._drift_b_next = np.zeros(self.m)
+        self._drift_tmp = np.zeros(self.m)
         self._have_prev = False
         # Rows that are not one smooth function over a step (the interior branch of a segment
         # distance, which appears and disappears) keep the plain VFI; the others are compensated.
         self._drift_rows = np.array([1.0 if c.smooth_rows is None or c.smooth_rows[r] else 0.0
                                      for c in self.constraints for r in range(c.rows)])
         self._q_prev = np.zeros(self.n)
-        self.W = np.zeros((self.m, self.n))
-        self.w = np.zeros(self.m)
-        self.dist = np.zeros(self.m)
-        self._Wviews = [(c, self.W[self.row0[i]:self.row0[i + 1]], self.w[self.row0[i]:self.row0[i + 1]],
-                         self.dist[self.row0[i]:self.row0[i + 1]]) for i, c in enumerate(self.constraints)]
+        self._dq = np.zeros(self.n)
 
     def _bounds_setup(self) -> None:
         """Set-up 3: velocity limits and the joint limits as variable bounds over all joints."""
         config = self.config
-        self.lb = np.zeros(self.n)
-        self.ub = np.zeros(self.n)
+        self._B = np.zeros((2, self.n))               # rows lb, ub (before the margin)
+        self.lb, self.ub = self._B[0], self._B[1]
         self.v_max = np.concatenate([k.v_max for k in self.kins])
         self._neg_v_max = -self.v_max
         # a joint step longer than JUMP_PERIODS periods at full speed is a jump (re-enable), not a step
         self._dq_jump2 = float((JUMP_PERIODS * config.dt) ** 2 * (self.v_max @ self.v_max))
         # Joint limits as bound vectors over all joints (no limits: the velocity bound alone).
         self._qall = np.zeros(self.n)
-        self._jl_min = np.full(self.n, -1e9)
-        self._jl_max = np.full(self.n, 1e9)
+        self._JL = np.vstack([np.full(self.n, -1e9), np.full(self.n, 1e9)])
         self._jl_eta = np.ones(self.n)
         for jl in self.joint_limits:
             k, s = self.kins[jl.robot], self.cols[jl.robot]
-            self._jl_min[s] = k.q_min + jl.margin
-            self._jl_max[s] = k.q_max - jl.margin
+            self._JL[0, s] = k.q_min + jl.margin
+            self._JL[1, s] = k.q_max - jl.margin
             self._jl_eta[s] = jl.eta_d
+        self._margin2 = np.array([[config.margin], [-config.margin]])
 
     def _sparsity_and_solver(self) -> None:
-        """Set-up 4: the fixed sparsity patterns of P and A = [W; I], the index maps that write
-        this cycle's numbers in OSQP's data order, and the OSQP solver."""
+        """Set-up 4: the fixed sparsity patterns of P and A = [W; I], the index maps that gather
+        this cycle's numbers in OSQP's data order, one arena for everything the solver sees, and
+        the solvers."""
         config = self.config
-        Pmask = np.zeros((self.n, self.n), dtype=bool)
+        m, n = self.m, self.n
+        Pmask = np.zeros((n, n), dtype=bool)
         for s in self.cols:
             Pmask[s, s] = True
         Pmask = np.triu(Pmask)
-        Amask = np.zeros((self.m + self.n, self.n), dtype=bool)
+        Amask = np.zeros((m + n, n), dtype=bool)
         for i, c in enumerate(self.constraints):
             for r in c.robots:
                 Amask[self.row0[i]:self.row0[i + 1], self.cols[r]] = True
-        Amask[self.m:, :] = np.eye(self.n, dtype=bool)
+        Amask[m:, :] = np.eye(n, dtype=bool)
         Pcsc, Acsc = self._csc(Pmask), self._csc(Amask)
-        # P data in CSC order is block after block (columns ascending); within a block, the upper
-        # triangle of that block column by column: index into each block's own ravel().
-        self._pidx_block, self._pslices, self._pdiag, off = [], [], [], 0
-        for s in self.cols:
-            nb = s.stop - s.start
-            cj, ri = np.nonzero(np.triu(np.ones((nb, nb), dtype=bool)).T)
-            self._pidx_block.append(ri * nb + cj)
-            self._pslices.append(slice(off, off + len(ri)))
-            self._pdiag.append(np.nonzero(ri == cj)[0])
-            off += len(ri)
-        self._Px = np.zeros(off)
-        # A data in CSC order; the identity rows are constant, the W rows are read from W.
+        # CSC data order is column by column, rows ascending (np.nonzero of the transpose)
+        cols_p, rows_p = np.nonzero(Pmask.T)
+        self._pidx = rows_p * n + cols_p
         cols_a, rows_a = np.nonzero(Amask.T)
-        self._Ax = np.where(rows_a >= self.m, 1.0, 0.0)
-        self._ax_w = np.nonzero(rows_a < self.m)[0]
-        self._aidx_w = rows_a[self._ax_w] * self.n + cols_a[self._ax_w]
-        self.l = np.full(self.m + self.n, -OSQP_INFTY)
-        self.u = np.full(self.m + self.n, OSQP_INFTY)
+        # A's data gathered from W with one index map; the identity rows read the constant 1
+        self._aidx = np.where(rows_a < m, rows_a * n + cols_a, m * n)
+        # One arena: f | P data | A data | l | u, so one sum checks all of it for NaN and inf.
+        nP, nA = len(self._pidx), len(self._aidx)
+        self._arena = np.zeros(n + nP + nA + 2 * (m + n))
+        o = 0
+        self.f = self._arena[o:o + n]
+        o += n
+        self._Px = self._arena[o:o + nP]
+        o += nP
+        self._Ax = self._arena[o:o + nA]
+        o += nA
+        self._LU = self._arena[o:].reshape(2, m + n)
+        self.l, self.u = self._LU[0], self._LU[1]
+        self.l[:] = -OSQP_INFTY
+        self.u[:] = OSQP_INFTY
+        self._Ax[:] = np.where(rows_a >= m, 1.0, 0.0)
+        # Lambda^2 (times the robot weight) in P's data order: on the diagonal entries
+        self._lam_px = np.where(rows_p == cols_p, self._lam_diag[cols_p] if n else 0.0, 0.0)
         self.solver = osqp.OSQP()
         self.solver.setup(Pcsc, self.f, Acsc, self.l, self.u, verbose=False, polishing=False,
                           eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
@@ -287,6 +342,9 @@ class TeleopQP:
         # copies and warnings (about 3x cheaper). Fall back to the public API if it changes.
         ext = getattr(self.solver, "_solver", None)
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info")) else None
+        self._daqp_model = None          # controller.solver = "daqp": set up on the first step
+        self._daqp_bu = np.zeros(m + n)  # DAQP's bounds: the n simple bounds first, then the rows
+        self._daqp_bl = np.full(m + n, -1e30)
         self.zero = np.zeros(self.n)
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
@@ -306,34 +364,37 @@ class TeleopQP:
     # ------------------------------------------------------------------ per cycle
     def _fail(self, status: str, t0: float, te=None, re=None) -> QPResult:
         return QPResult(False, status, self.zero.copy(), step_time_us=(time.perf_counter() - t0) * 1e6,
-                        translation_error=te if te is not None else np.full(self.N, np.nan),
-                        rotation_error=re if re is not None else np.full(self.N, np.nan))
+                        translation_error=np.array(te) if te is not None else np.full(self.N, np.nan),
+                        rotation_error=np.array(re) if re is not None else np.full(self.N, np.nan))
 
     def step(self, qs: Sequence[np.ndarray], t_d: Sequence[np.ndarray], r_d: Sequence[np.ndarray]) -> QPResult:
         """One control step at joint positions ``qs`` towards tip targets (t_d, r_d) per robot:
         assemble, solve (with the DAQP fallback), certify. Never raises; a failure is a result
         with ``ok`` False and qdot = 0."""
         t0 = time.perf_counter()
-        te = np.empty(self.N)
-        re = np.empty(self.N)
-        self._assemble_objective(qs, t_d, r_d, te, re)
-        Ax = self._assemble_constraints()
+        for k, q in zip(self.kins, qs):
+            k.update(q)
+        te, re = self._assemble_objective(t_d, r_d)
+        self._assemble_constraints(qs)
         # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
         # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
-        if not math.isfinite(float(self.f.sum() + Ax.sum() + self.u.sum())):
+        if not math.isfinite(float(self._arena.sum())):
             bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
             return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
         x, status, iters, solve_us, solver, accepted = self._solve_with_fallback()
         if not accepted or not math.isfinite(float(x.sum())):
-            name = _STATUS_NAMES.get(status, "solver_error")
+            name = status if isinstance(status, str) else _STATUS_NAMES.get(status, "solver_error")
             if accepted:
                 name = "non_finite_output"
             r = self._fail(name, t0, te, re)
-            r.iterations, r.solve_time_us = iters, solve_us
+            r.iterations, r.solve_time_us, r.solver = iters, solve_us, solver
             if status in (_S.OSQP_PRIMAL_INFEASIBLE, _S.OSQP_DUAL_INFEASIBLE, _S.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
                           _S.OSQP_DUAL_INFEASIBLE_INACCURATE) or not math.isfinite(float(x.sum())):
                 # after an infeasibility certificate the iterates diverge: start clean next time
-                self.solver.warm_start(x=self.zero, y=np.zeros(self.m + self.n))
+                if solver == "osqp":
+                    self.solver.warm_start(x=self.zero, y=np.zeros(self.m + self.n))
+                else:
+                    self._daqp_model = None
             return r
         x, viol, scaled = self._certified(x)
         # An inaccurate solution is used only once certified feasible (it is then safe, just not
@@ -342,79 +403,77 @@ class TeleopQP:
         label = ("solved" if status == _S.OSQP_SOLVED else "solved_inaccurate") if ok else "violation"
         self.last_x = x
         return QPResult(ok, label, x if ok else self.zero.copy(), iters, solve_us,
-                        (time.perf_counter() - t0) * 1e6, viol, scaled, te, re, solver)
+                        (time.perf_counter() - t0) * 1e6, viol, scaled, np.array(te), np.array(re), solver)
 
-    def _assemble_objective(self, qs, t_d, r_d, te: np.ndarray, re: np.ndarray) -> None:
-        """Kinematics of every robot, P (in OSQP's data order) and f; tracking errors into te, re."""
-        cfg = self.config
-        f, v6, Px = self.f, self._v6, self._Px
-        c_t = cfg.alpha * cfg.eta
-        c_r = (1.0 - cfg.alpha) * cfg.eta
+    def _assemble_objective(self, t_d, r_d) -> tuple[list[float], list[float]]:
+        """P (in OSQP's data order) and f from the kinematics of every robot; returns the tracking
+        errors (m, rad) per robot. P = S^T S + diag(w Lambda^2) and f = S^T v, one product each,
+        with S the stacked pre-scaled tip Jacobians (see ``_objective_setup``)."""
+        v = self._v
+        te, re = [], []
         for i, k in enumerate(self.kins):
-            k.update(qs[i])
-            wi = self.weights[i]
-            e_t = k.t - t_d[i]
-            sigma, g, angle = rotation_term(k.r, r_d[i])
-            J6 = k.J6
-            # P_i = w_i (J6^T diag(row_w) J6 + Lambda^2), written straight into OSQP's data order
-            Pi = J6.T @ (J6 * self._row_w_col)
-            Pv = Px[self._pslices[i]]
-            np.multiply(Pi.ravel()[self._pidx_block[i]], wi, out=Pv)
-            Pv[self._pdiag[i]] += self._wlam2[i]
-            self._Pblocks[i] = Pi  # unweighted J6^T diag(row_w) J6, for the dense fallback
-            # f_i = w_i eta J6^T [alpha e_t; (1 - alpha) g]
-            np.multiply(e_t, wi * c_t, out=v6[:3])
-            h = wi * c_r
-            v6[3], v6[4], v6[5] = h * g[0], h * g[1], h * g[2]
-            np.dot(v6, J6, out=f[self.cols[i]])
-            te[i] = math.sqrt(float(e_t @ e_t))
-            re[i] = angle
+            np.multiply(k.J6, self._c6[i], out=self._S_blocks[i])
+            tx, ty, tz = k.tip_xyz
+            dx, dy, dz = t_d[i].tolist()
+            ex, ey, ez = tx - dx, ty - dy, tz - dz
+            sigma, g, angle = rotation_term_floats(k.quat, r_d[i].tolist())
+            ct, cr = self._vt[i], self._vr[i]
+            v[6 * i:6 * i + 6] = (ct * ex, ct * ey, ct * ez, cr * g[0], cr * g[1], cr * g[2])
+            te.append(math.sqrt(ex * ex + ey * ey + ez * ez))
+            re.append(angle)
+        S = self._S
+        np.dot(S.T, S, out=self._P_full)
+        np.take(self._P_full.ravel(), self._pidx, out=self._Px)
+        self._Px += self._lam_px
+        np.dot(v, S, out=self.f)
+        return te, re
 
-    def _assemble_constraints(self) -> np.ndarray:
-        """Every VFI row (W, w), the drift compensation, the joint-limit and velocity bounds, the
-        tightened l, u and A's data; returns the W part of A's data (for the finiteness check)."""
+    def _assemble_constraints(self, qs) -> None:
+        """Every VFI row (gradients, then W = G J per robot, one product each), the drift
+        compensation, the joint-limit and velocity bounds, the tightened l, u and A's data."""
         cfg = self.config
-        W, w = self.W, self.w
-        W.fill(0.0)
-        for c, Wc, wc, dc in self._Wviews:
-            c.evaluate(self.kins, Wc, wc, dc)
-        for i, k in enumerate(self.kins):
-            self._qall[self.cols[i]] = k.q
-        if cfg.drift_compensation and self.m:
+        m = self.m
+        kins = self.kins
+        for c, wc, dc in self._rowviews:
+            c.gradients(kins, wc, dc)
+        for i, G, Wi, slots in self._chain:
+            k = kins[i]
+            J = (k.J6 if slots[0] == "tip" else k.J6_shaft) if len(slots) == 1 else \
+                np.concatenate([k.J6 if sk == "tip" else k.J6_shaft for sk in slots])
+            np.matmul(G, J, out=Wi)
+        np.concatenate(qs, out=self._qall)
+        if cfg.drift_compensation and m:
             self._compensate_drift()
         # Joint-limit VFI rows and velocity limits, all robots at once:
         # max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), and a joint
         # already beyond a limit moves back no faster than its velocity limit.
-        lb, ub, qall = self.lb, self.ub, self._qall
         # (np.clip costs several microseconds on small arrays; minimum/maximum pairs do not)
-        vmax, nvmax = self.v_max, self._neg_v_max
-        np.subtract(self._jl_min, qall, out=lb)
-        lb *= self._jl_eta
-        np.maximum(lb, nvmax, out=lb)
-        np.minimum(lb, vmax, out=lb)
-        np.subtract(self._jl_max, qall, out=ub)
-        ub *= self._jl_eta
-        np.minimum(ub, vmax, out=ub)
-        np.maximum(ub, nvmax, out=ub)
-        m = self.m
-        Ax = W.ravel()[self._aidx_w]
-        self._Ax[self._ax_w] = Ax
-        u, l = self.u, self.l
-        np.subtract(w, cfg.margin, out=u[:m])
+        B = self._B
+        np.subtract(self._JL, self._qall, out=B)
+        B *= self._jl_eta
+        np.minimum(B, self.v_max, out=B)
+        np.maximum(B, self._neg_v_max, out=B)
+        np.take(self._W_ext, self._aidx, out=self._Ax)
+        LU = self._LU
+        np.subtract(self.w, cfg.margin, out=LU[1, :m])
         # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
-        ub_t, lb_t = u[m:], l[m:]
-        np.subtract(ub, cfg.margin, out=ub_t)
-        np.add(lb, cfg.margin, out=lb_t)
+        np.add(B, self._margin2, out=LU[:, m:])
+        lb_t, ub_t = LU[0, m:], LU[1, m:]
         if (lb_t > ub_t).any():
-            mid = 0.5 * (lb + ub)
+            mid = 0.5 * (self.lb + self.ub)
             np.maximum(ub_t, mid, out=ub_t)
             np.minimum(lb_t, mid, out=lb_t)
-        return Ax
 
     def _solve_with_fallback(self):
-        """OSQP, or DAQP when ADMM stalls (and for a streak of cycles after that).
+        """OSQP, or DAQP when ADMM stalls (and for a streak of cycles after that); or DAQP's
+        warm-started model alone (``solver = "daqp"``).
         Returns (x, status, iterations, solve us, solver name, accepted)."""
         cfg = self.config
+        if cfg.solver == "daqp":
+            x, flag, iters, us = self._solve_daqp_model()
+            if flag in (1, 2):
+                return x, _S.OSQP_SOLVED, iters, us, "daqp", True
+            return x, _DAQP_STATUS.get(flag, "solver_error"), iters, us, "daqp", False
         in_streak = self._daqp_streak > 0 and cfg.fallback
         if in_streak:
             # OSQP stalled moments ago: this contact-rich stretch goes to DAQP directly for a few
@@ -457,28 +516,55 @@ class TeleopQP:
         return x, viol, scaled
 
     def _dense_P(self) -> np.ndarray:
-        """Block-diagonal P from this step's blocks (w_i (J6^T diag(row_w) J6 + Lambda^2))."""
+        """Block-diagonal P of this step, dense: S^T S + diag(w Lambda^2)."""
         P = self._P_dense
-        for i, s in enumerate(self.cols):
-            blk = P[s, s]
-            np.multiply(self._Pblocks[i], self.weights[i], out=blk)
-            blk.flat[:: blk.shape[0] + 1] += self._wlam2[i]
+        np.copyto(P, self._P_full)
+        P.flat[:: self.n + 1] += self._lam_diag
         return P
+
+    def _daqp_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tightened problem's bounds in DAQP's order: the n simple bounds, then the rows."""
+        m, bu, bl = self.m, self._daqp_bu, self._daqp_bl
+        bu[:self.n] = self.u[m:]
+        bu[self.n:] = self.u[:m]
+        bl[:self.n] = self.l[m:]
+        return bu, bl
 
     def _solve_daqp(self) -> tuple[np.ndarray, bool, float]:
         """The current (tightened) problem, dense, on DAQP: (x, ok, solve time in us)."""
         P, f, W = self._dense_P(), self.f, self.W
-        m = self.m
-        bu = np.concatenate([self.u[m:], self.u[:m]])
-        bl = np.concatenate([self.l[m:], np.full(m, -1e30)])
+        bu, bl = self._daqp_bounds()
         t = time.perf_counter()
         try:
-            x, _, exitflag, _ = daqp.solve(P.copy(), f.copy(), W.copy(), bu, bl, iter_limit=500)
+            x, _, exitflag, _ = daqp.solve(P.copy(), f.copy(), W.copy(), bu.copy(), bl.copy(), iter_limit=500)
         except Exception:  # a solver error is a failed step, never an exception in the loop
             return self.zero.copy(), False, (time.perf_counter() - t) * 1e6
         us = (time.perf_counter() - t) * 1e6
         x = np.asarray(x, dtype=float)
         return x, bool(exitflag == 1 and np.isfinite(x).all()), us
+
+    def _solve_daqp_model(self) -> tuple[np.ndarray, int, int, float]:
+        """The current (tightened) problem on DAQP's model, warm-started from the previous
+        step's active set: (x, exit flag, iterations, solve time in us)."""
+        P, bu, bl = self._dense_P(), *self._daqp_bounds()
+        t = time.perf_counter()
+        try:
+            if self._daqp_model is None:
+                model = daqp.Model()
+                model.settings = {"iter_limit": 500}
+                flag, _ = model.setup(P, self.f, self.W, bu, bl)
+                if flag < 0:
+                    return self.zero.copy(), int(flag), 0, (time.perf_counter() - t) * 1e6
+                self._daqp_model = model
+            else:
+                self._daqp_model.update(H=P, f=self.f, A=self.W, bupper=bu, blower=bl)
+            x, _, flag, info = self._daqp_model.solve()
+        except Exception:  # a solver error is a failed step, never an exception in the loop
+            self._daqp_model = None
+            return self.zero.copy(), -100, 0, (time.perf_counter() - t) * 1e6
+        us = (time.perf_counter() - t) * 1e6
+        x = np.array(x, dtype=float)
+        return x, int(flag), int(info.get("iterations", 0)), us
 
     def _compensate_drift(self) -> None:
         """Discrete-time correction of the VFI rows (see README, "Why the plain VFI leaks").
@@ -499,12 +585,16 @@ class TeleopQP:
         b_next = self._drift_b_next
         np.multiply(sigma, w, out=b_next)
         b_next *= dt
-        b_next += g * self._one_minus_eta_dt
+        short = self._drift_tmp
+        np.multiply(g, self._one_minus_eta_dt, out=short)
+        b_next += short
         if self._have_prev:
-            dq = self._qall - self._q_prev
+            dq = self._dq
+            np.subtract(self._qall, self._q_prev, out=dq)
             dq2 = float(dq @ dq)
             if dq2 <= self._dq_jump2:
-                short = self._drift_b - self._drift_a @ dq
+                np.dot(self._drift_a, dq, out=short)
+                np.subtract(self._drift_b, short, out=short)
                 short -= g
                 # Second-order drift is at most curvature * |dq|^2; a larger shortfall is a kink of
                 # the distance (closest points switching on parallel shafts), not drift: cap it.
@@ -528,7 +618,9 @@ class TeleopQP:
             ext.solve()
             info = ext.info
             return np.array(ext.solution.x), info.status_val, int(info.iter), info.solve_time * 1e6
-        self.solver.update(Px=self._Px, Ax=self._Ax, q=self.f, l=self.l, u=self.u)
+        # the public API keeps the arrays it is given (as its scipy matrices' data): hand it copies
+        self.solver.update(Px=self._Px.copy(), Ax=self._Ax.copy(), q=self.f.copy(), l=self.l.copy(),
+                           u=self.u.copy())
         res = self.solver.solve(raise_error=False)
         return np.array(res.x), res.info.status_val, int(res.info.iter), res.info.solve_time * 1e6
 
@@ -575,11 +667,5 @@ class TeleopQP:
 
     def dense_problem(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P, f, W, w, lb, ub) of the last step in dense form, for independent solvers in tests."""
-        P = np.zeros((self.n, self.n))
-        for i, s in enumerate(self.cols):
-            nb = s.stop - s.start
-            blk = np.zeros(nb * nb)
-            blk[self._pidx_block[i]] = self._Px[self._pslices[i]]
-            blk = blk.reshape(nb, nb)
-            P[s, s] = blk + np.triu(blk, 1).T
-        return P, self.f.copy(), self.W.copy(), self.w.copy(), self.lb.copy(), self.ub.copy()
+        return (self._dense_P().copy(), self.f.copy(), self.W.copy(), self.w.copy(), self.lb.copy(),
+                self.ub.copy())

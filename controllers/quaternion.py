@@ -75,13 +75,18 @@ def from_rotation(R: np.ndarray) -> np.ndarray:
 
     Plain floats, one allocation: a kinematics update calls this every cycle.
     """
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    return np.array(quat_from_rotation_floats(R.tolist()))
+
+
+def quat_from_rotation_floats(R) -> tuple[float, float, float, float]:
+    """``from_rotation`` on a rotation given as three rows of plain floats; returns (w, x, y, z)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R
     t = m00 + (m11 + m22)  # Eigen's unrolled trace sums this way (the last bit of w depends on it)
     if t > 0.0:
         t = math.sqrt(t + 1.0)
         w = 0.5 * t
         t = 0.5 / t
-        return np.array([w, (m21 - m12) * t, (m02 - m20) * t, (m10 - m01) * t])
+        return (w, (m21 - m12) * t, (m02 - m20) * t, (m10 - m01) * t)
     if m11 > m00:
         i = 2 if m22 > m11 else 1
     else:
@@ -90,16 +95,16 @@ def from_rotation(R: np.ndarray) -> np.ndarray:
         t = math.sqrt(m00 - m11 - m22 + 1.0)
         x = 0.5 * t
         t = 0.5 / t
-        return np.array([(m21 - m12) * t, x, (m10 + m01) * t, (m20 + m02) * t])
+        return ((m21 - m12) * t, x, (m10 + m01) * t, (m20 + m02) * t)
     if i == 1:
         t = math.sqrt(m11 - m22 - m00 + 1.0)
         y = 0.5 * t
         t = 0.5 / t
-        return np.array([(m02 - m20) * t, (m01 + m10) * t, y, (m21 + m12) * t])
+        return ((m02 - m20) * t, (m01 + m10) * t, y, (m21 + m12) * t)
     t = math.sqrt(m22 - m00 - m11 + 1.0)
     z = 0.5 * t
     t = 0.5 / t
-    return np.array([(m10 - m01) * t, (m02 + m20) * t, (m12 + m21) * t, z])
+    return ((m10 - m01) * t, (m02 + m20) * t, (m12 + m21) * t, z)
 
 
 def to_matrix(q: np.ndarray) -> np.ndarray:

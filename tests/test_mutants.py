@@ -677,7 +677,8 @@ def test_shaft_segment_is_the_segment_the_shaft_constraints_use():
     length from the distal end, back along the distal direction."""
     k = _psms()[0]
     k.update(_q(k, 5))
-    p, u, lo, hi, _ = C.LineLine._line([k], C.RobotShaft(0))
+    p, u, lo, hi = C.LineLine._line([k], C.RobotShaft(0))
+    p, u = np.array(p), np.array(u)
     a, b = k.shaft_segment()
     assert np.allclose(a, p + lo * u, atol=1e-15) and np.allclose(b, p + hi * u, atol=1e-15)
     assert np.linalg.norm(b - a) == pytest.approx(k.shaft_length, rel=1e-12)
