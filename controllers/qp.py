@@ -346,6 +346,7 @@ class TeleopQP:
         self._daqp_bu = np.zeros(m + n)  # DAQP's bounds: the n simple bounds first, then the rows
         self._daqp_bl = np.full(m + n, -1e30)
         self.zero = np.zeros(self.n)
+        self._excess = np.zeros(m + 2 * n)
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
 
@@ -463,6 +464,8 @@ class TeleopQP:
             mid = 0.5 * (self.lb + self.ub)
             np.maximum(ub_t, mid, out=ub_t)
             np.minimum(lb_t, mid, out=lb_t)
+        # this step's joints are the next step's previous ones (for the drift compensation)
+        self._q_prev, self._qall = self._qall, self._q_prev
 
     def _solve_with_fallback(self):
         """OSQP, or DAQP when ADMM stalls (and for a streak of cycles after that); or DAQP's
@@ -600,13 +603,13 @@ class TeleopQP:
                 # the distance (closest points switching on parallel shafts), not drift: cap it.
                 np.maximum(short, 0.0, out=short)
                 np.minimum(short, DRIFT_CURVATURE_BOUND * dq2, out=short)
-                short *= self._drift_rows  # smooth distances only (see __init__)
+                # smooth distances only (see __init__), as a rate: / (sigma dt)
+                short *= self._drift_rows
                 short /= sigma
                 short *= 1.0 / dt
                 w -= short
         np.multiply(sigma[:, None], self.W, out=self._drift_a)
         self._drift_b, self._drift_b_next = b_next, self._drift_b
-        np.copyto(self._q_prev, self._qall)
         self._have_prev = True
 
     def _solve(self):
@@ -626,12 +629,14 @@ class TeleopQP:
 
     def _violation(self, x: np.ndarray) -> float:
         """Worst violation of W x <= w and lb <= x <= ub (0 if none)."""
-        v = 0.0
-        if self.m:
-            Wx = self.W @ x
-            Wx -= self.w
-            v = float(Wx.max())
-        return max(v, float((x - self.ub).max()), float((self.lb - x).max()), 0.0)
+        m, n = self.m, self.n
+        z = self._excess   # [W x - w, x - ub, lb - x]: one reduction
+        if m:
+            np.dot(self.W, x, out=z[:m])
+            z[:m] -= self.w
+        np.subtract(x, self.ub, out=z[m:m + n])
+        np.subtract(self.lb, x, out=z[m + n:])
+        return max(float(z.max()), 0.0)
 
     def _certify(self, x: np.ndarray) -> float:
         """Largest s in [0, 1] with s*x feasible, where rows allow it (w >= 0 there)."""
