@@ -149,7 +149,7 @@ def build_scene(wc: W.Workcell) -> Scene:
     cfg = QPConfig(alpha=c.alpha, beta=c.beta if c.beta is not None else 0.5, weights=W.weights_of(wc), eta=c.eta,
                    lambdas=lambdas, eps_abs=c.eps_abs, eps_rel=c.eps_rel, max_iter=c.max_iter,
                    time_limit_s=c.time_limit_s, fallback=c.fallback, dt=wc.loop.period_s,
-                   drift_compensation=c.drift_compensation)
+                   drift_compensation=c.drift_compensation, solver=c.solver)
     q0 = [_q0(wc, i, k) for i, k in enumerate(kins)]
     meta = {}
     shafts = [f for f in wc.constraints if f.kind == "shaft_shaft"]

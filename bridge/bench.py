@@ -7,6 +7,7 @@ import gc
 import math
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -17,84 +18,145 @@ def _pct(a, p):
     return float(np.percentile(a, p)) if len(a) else None
 
 
+def _case(scene) -> str:
+    """The benchmark case of a scene: 'infant', 'dvrk' or 'three-psm' (from the workcell name)."""
+    return next((c for c in ("infant", "dvrk", "three-psm") if scene.name.startswith(c)), scene.name)
+
+
 def _teleop_targets(scene, k: int, dt: float, t0, r0):
     """A smooth master-like motion: each tip circles 20 mm around its start at 0.25 Hz and
     leans towards the other robot, pressing cuboid walls, entry-sphere limits or the other shaft."""
     s = k * dt
+    dvrk = _case(scene) == "dvrk"
     out = []
     for i, t in enumerate(t0):
         side = -1.0 if i == 0 else 1.0
         ph = 2 * math.pi * 0.25 * s + i
         off = np.array([-side * 0.012 + 0.02 * math.cos(ph), 0.02 * math.sin(ph), 0.015 * math.sin(0.5 * ph)])
-        if scene.name == "dvrk" and i == 1:
+        if dvrk and i == 1:
             off[:] = 0.0  # the right tool holds its peg, as in the paper
-        if scene.name == "dvrk" and i == 0:
+        if dvrk and i == 0:
             off = np.array([0.03 + 0.02 * math.cos(ph), 0.01 * math.sin(ph), 0.0])
         out.append(t + off)
     return out, r0
 
 
-def controller(steps: int = 3000, dt: float = 0.001, quadprog_reference: bool = True) -> dict:
-    """Times ``steps`` consecutive teleoperation steps (kinematics of both robots, every
-    constraint row, the OSQP solve) for the infant and dVRK cases."""
-    from sim_backends.scenes import dvrk_scene, infant_scene
+def _scenes():
+    from sim_backends.scenes import dvrk_scene, infant_scene, shipped_scene
 
+    return (("infant", infant_scene), ("dvrk", dvrk_scene), ("three-psm", lambda: shipped_scene("three-psm")))
+
+
+def controller(steps: int = 3000, dt: float = 0.001, quadprog_reference: bool = True,
+               solvers: tuple[str, ...] = ("osqp", "daqp"), exact_every: int = 10,
+               dq_reference: bool = True) -> dict:
+    """Times ``steps`` consecutive teleoperation steps (kinematics of every robot, every
+    constraint row, the solve, certification) for the infant, dVRK and three-PSM cases, once per
+    solver (``controller.solver``: the osqp figures at the top level of each case, the others
+    under their name). Every ``exact_every`` steps the same tightened problem is also solved
+    exactly (quadprog, dense active set, when installed): ``qdot_vs_exact`` gives the distance
+    |qdot - qdot_exact| (rad/s or m/s) per joint and overall, and the relative objective gap.
+    With dqrobotics installed, the DQ Robotics + quadprog reference step of the infant case is
+    timed in the same run (``dq_reference``)."""
     try:
-        import quadprog  # noqa: F401  (test extra; the reference figure is skipped without it)
+        import quadprog  # noqa: F401  (test extra; the exact solutions are skipped without it)
     except ImportError:
         quadprog_reference = False
     results = {}
-    for scene in (infant_scene(), dvrk_scene()):
-        qp = scene.make_qp()
-        t0, r0 = scene.home_targets()
-        qs = [q.copy() for q in scene.q0]
-        step_us, solve_us, iters, viol = [], [], [], []
-        statuses: dict[str, int] = {}
-        ref_us = []
-        gc.collect()
-        gc.disable()
+    for case, make in _scenes():
+        out = None
+        for solver in solvers:
+            scene = make()
+            scene.config = replace(scene.config, solver=solver)
+            r = _run_case(scene, steps, dt, exact_every if quadprog_reference else 0)
+            if out is None:
+                out = r
+            else:
+                out[solver] = r
+        results[case] = out
+    if dq_reference:
         try:
-            for k in range(steps):
-                td, rd = _teleop_targets(scene, k, dt, t0, r0)
-                res = qp.step(qs, td, rd)
-                step_us.append(res.step_time_us)
-                solve_us.append(res.solve_time_us)
-                iters.append(res.iterations)
-                viol.append(res.max_violation)
-                key = res.status if res.solver == "osqp" else f"{res.status}({res.solver})"
-                statuses[key] = statuses.get(key, 0) + 1
-                if quadprog_reference and k % 10 == 0:
-                    ref_us.append(_quadprog_time(qp))
-                qs = [q + dt * res.qdot[s] for q, s in zip(qs, qp.cols)]
-        finally:
-            gc.enable()
-        case = {
-            "steps": steps,
-            "step_median_us": round(_pct(step_us, 50), 1), "step_p99_us": round(_pct(step_us, 99), 1),
-            "step_max_us": round(max(step_us), 1),
-            "solve_median_us": round(_pct(solve_us, 50), 1), "solve_p99_us": round(_pct(solve_us, 99), 1),
-            "iterations_median": float(np.median(iters)), "rows": qp.rows_total,
-            "max_violation": float(max(viol)), "statuses": statuses,
-            "active_rows_last": int(qp.active(res.qdot).sum()),
-        }
-        if ref_us:
-            case["quadprog_dense_solve_median_us"] = round(_pct(ref_us, 50), 1)
-        results["infant" if scene.name == "infant" else "dvrk"] = case
+            from .bench_reference import dq_reference_step
+        except ImportError:  # dqrobotics is not installed
+            dq_reference_step = None
+        if dq_reference_step is not None:
+            ref = dq_reference_step(steps=max(300, steps // 3), dt=dt)
+            ref["ours_over_reference"] = round(results["infant"]["step_median_us"] / ref["step_median_us"], 3)
+            results["infant"]["dq_reference"] = ref
     return results
 
 
-def _quadprog_time(qp) -> float:
-    """Time of quadprog alone on the same dense problem (an independent reference figure)."""
+def _run_case(scene, steps: int, dt: float, exact_every: int) -> dict:
+    qp = scene.make_qp()
+    t0, r0 = scene.home_targets()
+    qs = [q.copy() for q in scene.q0]
+    names = [f"{k.name}/{j}" for k in qp.kins for j in (k.spec.joint_names or range(k.n))]
+    step_us, solve_us, iters, viol = [], [], [], []
+    statuses: dict[str, int] = {}
+    ref_us, dist, gaps = [], [], []
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(steps):
+            td, rd = _teleop_targets(scene, k, dt, t0, r0)
+            res = qp.step(qs, td, rd)
+            step_us.append(res.step_time_us)
+            solve_us.append(res.solve_time_us)
+            iters.append(res.iterations)
+            viol.append(res.max_violation)
+            key = res.status if res.solver == qp.config.solver else f"{res.status}({res.solver})"
+            statuses[key] = statuses.get(key, 0) + 1
+            # the distance of the configured solver's own solutions (not its fallback's) from the exact one
+            if exact_every and k % exact_every == 0 and res.ok and res.solver == qp.config.solver:
+                x_ref, us, gap = _exact(qp, res.qdot)
+                if x_ref is not None:
+                    ref_us.append(us)
+                    dist.append(np.abs(res.qdot - x_ref))
+                    gaps.append(gap)
+            qs = [q + dt * res.qdot[s] for q, s in zip(qs, qp.cols)]
+    finally:
+        gc.enable()
+    case = {
+        "solver": qp.config.solver, "steps": steps,
+        "step_median_us": round(_pct(step_us, 50), 1), "step_p99_us": round(_pct(step_us, 99), 1),
+        "step_max_us": round(max(step_us), 1),
+        "solve_median_us": round(_pct(solve_us, 50), 1), "solve_p99_us": round(_pct(solve_us, 99), 1),
+        "iterations_median": float(np.median(iters)), "rows": qp.rows_total,
+        "max_violation": float(max(viol)), "statuses": statuses,
+        "active_rows_last": int(qp.active(res.qdot).sum()),
+    }
+    if ref_us:
+        D = np.array(dist)
+        worst = D.max(axis=1)
+        case["quadprog_dense_solve_median_us"] = round(_pct(ref_us, 50), 1)
+        case["qdot_vs_exact"] = {
+            "samples": len(D), "median": float(np.median(worst)), "max": float(worst.max()),
+            "per_joint_median": {nm: float(v) for nm, v in zip(names, np.median(D, axis=0))},
+            "per_joint_max": {nm: float(v) for nm, v in zip(names, D.max(axis=0))},
+            "objective_gap_rel_median": float(np.median(gaps)), "objective_gap_rel_max": float(max(gaps)),
+        }
+    return case
+
+
+def _exact(qp, x) -> tuple[np.ndarray | None, float, float]:
+    """The exact optimum of the tightened problem the solver saw (quadprog, dense active set):
+    (x*, solve time in us, relative objective gap of x). None when quadprog fails."""
     import quadprog
 
-    P, f, W, w, lb, ub = qp.dense_problem()
-    P = P + 1e-9 * np.eye(len(f))
-    n = len(f)
+    P, f, W, _, _, _ = qp.dense_problem()
+    m, n = qp.m, qp.n
     Cm = np.vstack([-W, np.eye(n), -np.eye(n)]).T
-    b = np.concatenate([-w, lb, -ub])
+    b = np.concatenate([-qp.u[:m], qp.l[m:], -qp.u[m:]])
     t = time.perf_counter()
-    quadprog.solve_qp(P, -f, Cm, b, 0)
-    return (time.perf_counter() - t) * 1e6
+    try:
+        x_ref = quadprog.solve_qp(P, -f, Cm, b, 0)[0]
+    except ValueError:  # "constraints are inconsistent" or P not positive definite
+        return None, 0.0, 0.0
+    us = (time.perf_counter() - t) * 1e6
+
+    def J(z):
+        return 0.5 * z @ P @ z + f @ z
+    return x_ref, us, float((J(x) - J(x_ref)) / max(abs(J(x_ref)), 1e-300))
 
 
 def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:

@@ -97,6 +97,9 @@ class ControllerSection(Strict):
     eps_rel: Annotated[float, Field(gt=0.0, le=1e-2)] = 1e-5
     fallback: bool = True
     drift_compensation: bool = True
+    solver: Literal["osqp", "daqp"] = Field(
+        "osqp", description="osqp: OSQP with the DAQP fallback (default); daqp: DAQP's warm-started exact "
+                            "active-set solve every step (see the README, 'Which solver')")
 
     @model_validator(mode="after")
     def _one_weighting(self):
