@@ -243,7 +243,7 @@ class PointPlane(Constraint):
         self._moving = bool(self._zeta.any())
 
     def gradients(self, kins, w, dist):
-        np.dot(self._N, _point(kins, self.point), out=dist)
+        self._N.dot(_point(kins, self.point), out=dist)
         dist -= self.c
         g = self._slack
         if self.zone == RESTRICTED:

@@ -209,6 +209,7 @@ class TeleopQP:
         self._S_blocks = [self._S[6 * i:6 * i + 6, s] for i, s in enumerate(self.cols)]
         self._v = np.zeros(6 * self.N)
         self._P_full = np.zeros((self.n, self.n))   # S^T S (without Lambda), dense
+        self._P_flat = self._P_full.reshape(-1)
         self._lam_diag = np.concatenate([wi * l2 for wi, l2 in zip(w, self.lam2)]) if self.n else np.zeros(0)
         self._P_dense = np.zeros((self.n, self.n))
 
@@ -327,6 +328,7 @@ class TeleopQP:
         o += nA
         self._LU = self._arena[o:].reshape(2, m + n)
         self.l, self.u = self._LU[0], self._LU[1]
+        self._u_rows, self._LU_bounds = self._LU[1, :m], self._LU[:, m:]
         self.l[:] = -OSQP_INFTY
         self.u[:] = OSQP_INFTY
         self._Ax[:] = np.where(rows_a >= m, 1.0, 0.0)
@@ -422,11 +424,13 @@ class TeleopQP:
             v[6 * i:6 * i + 6] = (ct * ex, ct * ey, ct * ez, cr * g[0], cr * g[1], cr * g[2])
             te.append(math.sqrt(ex * ex + ey * ey + ez * ez))
             re.append(angle)
+        # (array methods and fancy indexing: cheaper than the np.* functions on these sizes)
         S = self._S
-        np.dot(S.T, S, out=self._P_full)
-        np.take(self._P_full.ravel(), self._pidx, out=self._Px)
-        self._Px += self._lam_px
-        np.dot(v, S, out=self.f)
+        S.T.dot(S, out=self._P_full)
+        Px = self._Px
+        Px[:] = self._P_flat[self._pidx]
+        Px += self._lam_px
+        v.dot(S, out=self.f)
         return te, re
 
     def _assemble_constraints(self, qs) -> None:
@@ -442,7 +446,9 @@ class TeleopQP:
             J = (k.J6 if slots[0] == "tip" else k.J6_shaft) if len(slots) == 1 else \
                 np.concatenate([k.J6 if sk == "tip" else k.J6_shaft for sk in slots])
             np.matmul(G, J, out=Wi)
-        np.concatenate(qs, out=self._qall)
+        qall = self._qall
+        for s, q in zip(self.cols, qs):
+            qall[s] = q
         if cfg.drift_compensation and m:
             self._compensate_drift()
         # Joint-limit VFI rows and velocity limits, all robots at once:
@@ -454,12 +460,11 @@ class TeleopQP:
         B *= self._jl_eta
         np.minimum(B, self.v_max, out=B)
         np.maximum(B, self._neg_v_max, out=B)
-        np.take(self._W_ext, self._aidx, out=self._Ax)
-        LU = self._LU
-        np.subtract(self.w, cfg.margin, out=LU[1, :m])
+        self._Ax[:] = self._W_ext[self._aidx]
+        np.subtract(self.w, cfg.margin, out=self._u_rows)
         # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
-        np.add(B, self._margin2, out=LU[:, m:])
-        lb_t, ub_t = LU[0, m:], LU[1, m:]
+        np.add(B, self._margin2, out=self._LU_bounds)
+        lb_t, ub_t = self._LU_bounds
         if (lb_t > ub_t).any():
             mid = 0.5 * (self.lb + self.ub)
             np.maximum(ub_t, mid, out=ub_t)
