@@ -202,7 +202,9 @@ class TeleopQP:
         # c_i = sqrt(w_i alpha) on the linear rows, sqrt(w_i (1 - alpha) / 4) on the angular rows
         # (J_r~^T J_r~ = J_w^T J_w / 4); and f_i = S_i^T v_i with v_i = eta [sqrt(w_i alpha) t~;
         # 2 sqrt(w_i (1 - alpha)) g] (g from ``rotation_term``), so that c v = w eta [alpha t~; (1 - alpha) g].
-        self._c6 = [np.array([math.sqrt(wi * a)] * 3 + [0.5 * math.sqrt(wi * (1.0 - a))] * 3)[:, None] for wi in w]
+        # (tiled to each Jacobian's shape: broadcasting a column costs more than the product)
+        self._c6 = [np.tile(np.array([math.sqrt(wi * a)] * 3 + [0.5 * math.sqrt(wi * (1.0 - a))] * 3)[:, None], (1, nk))
+                    for wi, nk in zip(w, sizes)]
         self._vt = [eta * math.sqrt(wi * a) for wi in w]
         self._vr = [2.0 * eta * math.sqrt(wi * (1.0 - a)) for wi in w]
         self._S = np.zeros((6 * self.N, self.n))
@@ -292,7 +294,10 @@ class TeleopQP:
             self._JL[0, s] = k.q_min + jl.margin
             self._JL[1, s] = k.q_max - jl.margin
             self._jl_eta[s] = jl.eta_d
-        self._margin2 = np.array([[config.margin], [-config.margin]])
+        self._margin2 = np.vstack([np.full(self.n, config.margin), np.full(self.n, -config.margin)])
+        self._jl_eta2 = np.vstack([self._jl_eta, self._jl_eta])
+        self._v_max2 = np.vstack([self.v_max, self.v_max])
+        self._neg_v_max2 = -self._v_max2
 
     def _sparsity_and_solver(self) -> None:
         """Set-up 4: the fixed sparsity patterns of P and A = [W; I], the index maps that gather
@@ -455,11 +460,12 @@ class TeleopQP:
         # max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), and a joint
         # already beyond a limit moves back no faster than its velocity limit.
         # (np.clip costs several microseconds on small arrays; minimum/maximum pairs do not)
+        # (constants stacked to B's shape: broadcasting costs more than the arithmetic here)
         B = self._B
         np.subtract(self._JL, self._qall, out=B)
-        B *= self._jl_eta
-        np.minimum(B, self.v_max, out=B)
-        np.maximum(B, self._neg_v_max, out=B)
+        B *= self._jl_eta2
+        np.minimum(B, self._v_max2, out=B)
+        np.maximum(B, self._neg_v_max2, out=B)
         self._Ax[:] = self._W_ext[self._aidx]
         np.subtract(self.w, cfg.margin, out=self._u_rows)
         # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
