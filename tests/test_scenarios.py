@@ -220,6 +220,18 @@ def test_infant_peg_transfer_keeps_entry_spheres_and_cuboids(infant_run):
     assert "clutched" in codes and codes.count("following") >= 2
 
 
+def test_infant_peg_transfer_on_the_daqp_solver():
+    """controller.solver = "daqp" (issue 14): the same scenario keeps the entry spheres and the
+    cuboids to the same bounds as OSQP, every step solved by DAQP, no fault."""
+    s = run_scenario("infant-peg-transfer", {**INFANT_ONE_TRANSFER, "controller.solver": "daqp"}).summary
+    c = s["constraints"]
+    assert s["final_state"] == "FOLLOWING" and not s["faults"]
+    assert max(c[f"{side}/entry_sphere"]["max_violation_mm"] for side in ("left", "right")) <= 0.05
+    assert max(v["max_violation_mm"] for k, v in c.items() if "/cuboid/" in k) <= 0.014
+    assert min(c[f"{side}/entry_sphere"]["max_distance_mm"] for side in ("left", "right")) > 1.9
+    assert s["qp"]["failures"] == 0, s["qp"]
+
+
 def test_plain_vfi_leaks_through_the_entry_sphere_and_compensation_fixes_it():
     """Why the drift compensation exists: the plain discrete-time VFI lets the shaft drift out of
     the entry sphere by a fraction of a millimetre (the paper measured 0.5 mm on hardware)."""
