@@ -47,8 +47,34 @@ def joint_types(model: pin.Model) -> list[str]:
     return out
 
 
+class _ArrayOf:
+    """A read-only attribute: a fresh array of the plain floats in attribute ``src``, built on
+    first use after each update (``update`` resets the cache ``_<name>`` to None)."""
+
+    def __init__(self, src: str, doc: str):
+        self.src, self.__doc__ = src, doc
+
+    def __set_name__(self, owner, name):
+        self.cache = "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        v = getattr(obj, self.cache)
+        if v is None:
+            v = np.array(getattr(obj, self.src))
+            setattr(obj, self.cache, v)
+        return v
+
+
 class RobotKinematics:
     """Kinematics of one robot at its place in the world (see module docstring)."""
+
+    t = _ArrayOf("tip_xyz", "(3,) tip translation, m (world).")
+    R = _ArrayOf("_rot", "(3, 3) tip rotation (world).")
+    r = _ArrayOf("quat", "(4,) tip orientation, unit quaternion (w, x, y, z) as pinocchio.Quaternion(R) gives it.")
+    shaft_p = _ArrayOf("shaft_xyz", "(3,) distal shaft end, m (world).")
+    shaft_u = _ArrayOf("shaft_dir", "(3,) unit shaft direction, distal (world).")
 
     def __init__(self, name: str, model_name: "str | models.ModelSpec", base: np.ndarray | None = None):
         model, spec = models.load(model_name)
@@ -123,42 +149,7 @@ class RobotKinematics:
         self.quat = quat_from_rotation_floats(self._rot)
         self.shaft_xyz = (Hs[0][3], Hs[1][3], Hs[2][3])
         self.shaft_dir = (Hs[0][2], Hs[1][2], Hs[2][2])
-        self._t = self._R = self._r = self._sp = self._su = None
-
-    @property
-    def t(self) -> np.ndarray:
-        """(3,) tip translation, m (world)."""
-        if self._t is None:
-            self._t = np.array(self.tip_xyz)
-        return self._t
-
-    @property
-    def R(self) -> np.ndarray:
-        """(3, 3) tip rotation (world)."""
-        if self._R is None:
-            self._R = np.array(self._rot)
-        return self._R
-
-    @property
-    def r(self) -> np.ndarray:
-        """(4,) tip orientation, unit quaternion (w, x, y, z) as pinocchio.Quaternion(R) gives it."""
-        if self._r is None:
-            self._r = np.array(self.quat)
-        return self._r
-
-    @property
-    def shaft_p(self) -> np.ndarray:
-        """(3,) distal shaft end, m (world)."""
-        if self._sp is None:
-            self._sp = np.array(self.shaft_xyz)
-        return self._sp
-
-    @property
-    def shaft_u(self) -> np.ndarray:
-        """(3,) unit shaft direction, distal (world)."""
-        if self._su is None:
-            self._su = np.array(self.shaft_dir)
-        return self._su
+        self._t = self._R = self._r = self._shaft_p = self._shaft_u = None
 
     def rotation_jacobian(self) -> np.ndarray:
         """J_r (4,n): d vec4(r)/dt = 0.5 * omega * r  =>  J_r = 0.5 * haminus4(r)[:, 1:] @ J_w."""
