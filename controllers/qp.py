@@ -11,7 +11,14 @@ assembly uses; tests check it against the explicit form.
 
 Performance: the sparsity patterns of P (block diagonal, dense blocks) and
 A = [W; I] (each row dense over the robots it involves) are fixed at setup; each cycle only
-numeric arrays are written in place and passed to ``OSQP.update`` in pattern order.
+numeric arrays are written in place and passed to OSQP in pattern order. P = S^T S + diag(w
+Lambda^2) with S the stacked, pre-scaled tip Jacobians (one product, one gather); each constraint
+writes 6-vector gradients per robot frame and one product per robot turns them into W; A's data
+is one gather from W; one sum over one buffer checks everything the solver sees for NaN and inf.
+``tests/test_qp_spec.py`` holds the plain reference assembly this must equal.
+
+``QPConfig.solver = "daqp"`` solves every step with DAQP's model instead (warm-started from the
+previous active set; exact; no fallback), certified the same way.
 
 Hard constraints: OSQP meets constraints only to its tolerance, so the solver sees w tightened by
 ``margin`` and the returned solution is then certified: if any row still exceeds w by more than
