@@ -83,6 +83,8 @@ def controller(steps: int = 3000, dt: float = 0.001, quadprog_reference: bool = 
             ref = dq_reference_step(steps=max(300, steps // 3), dt=dt)
             ref["ours_over_reference"] = round(results["infant"]["step_median_us"] / ref["step_median_us"], 3)
             results["infant"]["dq_reference"] = ref
+        else:
+            results["infant"]["dq_reference"] = "not run: needs dqrobotics (pip install '.[reference]')"
     return results
 
 
