@@ -117,8 +117,8 @@ def summarize(scn: A.System, b: Bridge, stats, metrics: dict, duration: float, r
                        "eta_d": sorted({c.eta_d for c in b.qp.constraints}),
                        "scale": scn.meta.get("scale")},
         "loop": loop,
-        # steps DAQP solved: fallbacks under solver = "osqp", every solved step under "daqp"
-        "qp": {"failures": b.qp_failures_total, "solver": scn.scene.config.solver,
+        # steps DAQP solved: its fallbacks under solver = "osqp", all its steps under "daqp"
+        "qp": {"failures": b.qp_failures_total,
                "daqp_fallbacks" if scn.scene.config.solver == "osqp" else "daqp_steps": int(rec.qp_daqp[:n].sum())},
         "robots": robots, "constraints": cons, "joint_limits": jl, "masters": masters,
         "faults": faults, "final_state": b.state.name,
