@@ -65,6 +65,7 @@ class Code(str, enum.Enum):
     DEVICE_NOTICE = "device_notice"       # what a driver reports (rejected samples, ...)
     DEVICE_TOO_SLOW = "device_too_slow"   # a stream too slow for the watchdog while enabling
     RECORDER_ERROR = "recorder_error"
+    MONITOR_ERROR = "monitor_error"       # the remote-monitoring publisher stopped (zenoh failed)
     REPEATED = "repeated"
 
 

@@ -10,6 +10,7 @@ from . import assemble as A
 from . import workcell as W
 from .clock import RealClock, SimClock
 from .realtime import RealtimeSettings
+from .monitor_pub import start_monitoring
 from .recorder import Recorder, constraint_summary, joint_limit_summary, summarize_series
 from .runtime import SIM_START_S, LoopConfig, Runner
 from .teleop import Bridge, TeleopState
@@ -40,13 +41,17 @@ def loop_config(wc: W.Workcell) -> LoopConfig:
                       simulated=not wc.realtime)
 
 
-def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None) -> RunResult:
+def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monitor_session=None) -> RunResult:
     """Build workcell ``wc``, run it on the simulated (or, with ``realtime``, the real) clock, and
     summarise it from the encoders.
 
     ``stop``: a ``runtime.SignalStop`` (or anything with ``attach(masters, now, heartbeat)`` and a
     ``should_stop`` call): it is given the masters and ends the loop when it says so; the summary's
-    ``loop.stopped_by`` is its reason (None for a run that ran its duration)."""
+    ``loop.stopped_by`` is its reason (None for a run that ran its duration).
+
+    With ``[monitoring] enabled`` the remote-monitoring publisher (``bridge.monitor_pub``) is
+    started before the loop (so before the real-time settings) and closed after the shutdown
+    (its liveliness token goes last); ``monitor_session`` replaces its ``zenoh.open`` (tests)."""
     loop = loop_config(wc)
     clock = RealClock() if wc.realtime else SimClock(start=SIM_START_S)
     t0 = clock.now() + SCRIPT_LEAD_S
@@ -55,14 +60,21 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None) -> Run
     bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params, on_event=on_event)
     bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
     runner = Runner(bridge, loop, clock)
+    monitor = start_monitoring(wc, bridge, runner, open_session=monitor_session)
     if stop is not None:
         stop.attach([pr.master for pr in bridge.pairs], clock.now, lambda: bridge.heartbeat)
     # the scripts start at t0; start the loop there too so operator time and run time agree
-    clock.sleep_until(t0)
-    stats = runner.run(duration, progress=progress, should_stop=stop)
+    try:
+        clock.sleep_until(t0)
+        stats = runner.run(duration, progress=progress, should_stop=stop)
+    finally:
+        if monitor is not None:
+            monitor.close()
     metrics = bridge.recorder.encoder_metrics(bridge)
     summary = summarize(scn, bridge, stats, metrics, duration, wc.realtime)
     summary["loop"]["stopped_by"] = runner.stop_reason
+    if monitor is not None:
+        summary["monitoring"] = monitor.summary()
     return RunResult(scn, bridge, stats, summary, metrics)
 
 

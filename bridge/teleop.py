@@ -28,6 +28,7 @@ dVRK PID) and are what every reported distance is computed from.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -150,6 +151,8 @@ class Bridge:
         self.r_d = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in self.kins]
         self.cycles = CycleLog(sum(n), len(n), len(self.pairs), n_rows=self.qp.m)
         self.recorder = None
+        # events from other threads (post_event), emitted by the loop in its publish phase
+        self._posted: deque = deque(maxlen=1024)
         self.taps: list = []   # bridge.tap.CycleTap: records for telemetry/recording threads
 
     # ------------------------------------------------------------------ operator interface
@@ -174,6 +177,17 @@ class Bridge:
     def emit(self, level: Level, source: str, code: Code, message: str, records: list | None = None) -> Event:
         """Record an event (and hand it to the sink) at the current cycle."""
         return self.log.emit(self.now, self.cycle, level, source, code, message, records)
+
+    def post_event(self, level: Level, source: str, code: Code, message: str) -> None:
+        """An event from another thread (a telemetry or recording thread): queued, and emitted by
+        the loop in its next publish phase (the event log has one writer, the loop)."""
+        self._posted.append((level, source, code, message))
+
+    def drain_posted(self) -> None:
+        """Emit the events other threads posted (the loop does it each cycle; after the loop, the
+        thread that ran it)."""
+        while self._posted:
+            self.emit(*self._posted.popleft())
 
     def safe_state(self, state: TeleopState | None = None) -> None:
         """Hold every slave (zero joint velocity: the setpoint stays where it is) and zero every
@@ -304,6 +318,8 @@ class Bridge:
         threads: no encoding, no I/O here), then start the next record."""
         for tap in self.taps:
             tap.push(self.record)
+        if self._posted:
+            self.drain_posted()
         if self.recorder is not None:
             try:
                 self.recorder.record(self.record)

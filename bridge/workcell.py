@@ -390,6 +390,24 @@ class SimSection(Strict):
     hard_stop_margin_m: Annotated[float, Field(ge=0.0, le=0.1)] = 0.005
 
 
+class MonitoringSection(Strict):
+    """Remote monitoring over zenoh (``bridge.monitor_pub``): a publisher thread, never the loop,
+    publishes ``{prefix}{name}/status``, ``/events`` and ``/telemetry`` (JSON), answers
+    ``{prefix}{name}/config`` and declares the liveliness token ``{prefix}{name}/alive``. Its own
+    zenoh session: ``[monitoring.zenoh]``, or else the workcell's ``[zenoh]`` settings."""
+
+    enabled: bool = False
+    telemetry_hz: Annotated[float, Field(gt=0.0, le=200.0, description="Hz, telemetry samples (downsampled "
+                                         "from the loop in its publish phase)")] = 50.0
+    status_hz: Annotated[float, Field(gt=0.0, le=20.0, description="Hz, status samples")] = 4.0
+    prefix: Annotated[str, Field(pattern=r"^([A-Za-z0-9_-]+/)+$", description="key prefix ending in /")] = \
+        "teleop_bridge/"
+    zenoh: ZenohSection | None = Field(None, description="the publisher's session (default: the workcell's "
+                                       "[zenoh] endpoints, in a session of its own)")
+    event_queue: Annotated[int, Field(ge=16, le=1_000_000, description="events waiting to be sent; more are "
+                                      "counted as dropped")] = 10_000
+
+
 class Workcell(Strict):
     """A teleoperation workcell (one TOML file)."""
 
@@ -407,6 +425,7 @@ class Workcell(Strict):
     zenoh: ZenohSection | None = None
     can: CanSection | None = None
     sim: SimSection = SimSection()
+    monitoring: MonitoringSection = MonitoringSection()
 
     source: ClassVar[str] = "<config>"
 
@@ -884,6 +903,17 @@ def check(wc: Workcell) -> list[Issue]:
         if ns in seen_ns:
             err(f"{key}[{i}].device.namespace", f"{seen_ns[ns]} already uses namespace {ns!r}", it.device.namespace)
         seen_ns.setdefault(ns, f"{key}[{i}]")
+    # --- remote monitoring
+    if wc.monitoring.enabled:
+        if wc.monitoring.zenoh is None and wc.zenoh is None:
+            err("monitoring.zenoh", "monitoring needs a zenoh session: a [monitoring.zenoh] table (its listen "
+                "or connect endpoints) or the workcell's [zenoh] table", None, False)
+        mz = wc.monitoring.zenoh or wc.zenoh
+        if mz is not None and not (mz.connect or mz.listen):
+            where = "monitoring.zenoh" if wc.monitoring.zenoh is not None else "zenoh"
+            err(f"{where}.connect", "monitoring needs an explicit endpoint (connect or listen)", None, False)
+        if wc.name is not None and "/" in wc.name:
+            err("name", "with monitoring enabled the name is one zenoh key segment: no '/'", wc.name)
     # --- CAN buses and can402 axes
     _check_can(wc, kin_models, err)
     # --- pairs

@@ -1,0 +1,408 @@
+"""Remote monitoring over zenoh: a publisher thread that owns its own zenoh session.
+
+The loop never encodes or sends anything for monitoring. In its publish phase it copies every
+``every``-th cycle record into a ``bridge.tap.CycleTap`` (no lock, no allocation) and its event
+sink appends each event to a bounded deque (``put_event``: O(1), never blocks). This thread
+takes those copies and publishes, as JSON (README, "Watch a bridge remotely"):
+
+- ``{prefix}{name}/telemetry`` at ``telemetry_hz``: desired and measured tool poses (measured
+  from ``q_meas`` on kinematics *cloned* for this thread: the loop's pinocchio ``Data`` is never
+  touched here), joint setpoints and encoders, constraint distances and margins, master forces;
+- ``{prefix}{name}/status`` at ``status_hz``: the state per pair, the fault, loop statistics over
+  the last cycles, device health, the QP's status, the publisher's own counters;
+- ``{prefix}{name}/events``: each event as it happens;
+- a queryable ``{prefix}{name}/config`` answering the effective workcell (JSON);
+- the liveliness token ``{prefix}{name}/alive`` (monitors see a bridge come and go).
+
+A failure of zenoh (the session cannot be opened, a put raises) never reaches the loop: the
+publisher stops, says why in a ``monitor_error`` event (posted to the bridge, emitted by the loop
+in its next cycle) and the run goes on. Non-finite numbers become ``null`` in the JSON.
+
+Start the publisher (``start``) before the real-time settings are applied: a thread inherits the
+scheduling policy and CPU affinity of the thread that creates it, and zenoh's own threads those
+of the thread that opens the first session; none of them may run at FIFO priority on the loop's
+CPU. ``run_workcell`` does that; the service entry point calls ``start_monitoring`` the same way.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from .events import Code, Level
+from .pair import TeleopState
+
+__all__ = ["MonitorPublisher", "start_monitoring", "keys_for", "SCHEMA_VERSION", "STATUS_WINDOW"]
+
+SCHEMA_VERSION = 1
+STATUS_WINDOW = 1000      # cycles the status's loop statistics are taken over (1 s at 1 kHz)
+TAP_SLOTS = 64            # records the tap holds for this thread (about 1 s at 50 Hz)
+TAKE_LIMIT = 8            # records published per tick at most (a slow network drops, never queues)
+
+
+def keys_for(prefix: str, name: str) -> dict[str, str]:
+    """The zenoh keys of bridge ``name`` under ``prefix`` (``teleop_bridge/``)."""
+    base = f"{prefix}{name}/"
+    return {k: base + k for k in ("status", "events", "telemetry", "config", "alive")}
+
+
+def _num(x: float):
+    """A JSON number, or None for nan/inf (JSON has no NaN)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _vec(a: np.ndarray):
+    """A list of JSON numbers; None when no element is finite (e.g. no reading yet)."""
+    vals = a.tolist()
+    out = [v if math.isfinite(v) else None for v in vals]
+    return None if all(v is None for v in out) else out
+
+
+def _state_name(v: int) -> str:
+    try:
+        return TeleopState(int(v)).name
+    except ValueError:
+        return f"UNKNOWN({int(v)})"
+
+
+class MonitorPublisher:
+    """Publishes one bridge's monitoring keys from its own thread (see the module docstring).
+
+    ``bridge``: the ``Bridge``; ``runner``: its ``Runner`` (loop statistics; may be None);
+    ``workcell``: the effective configuration (answered on ``/config``); ``zenoh_section``: the
+    session's settings (``drivers.crtk_zenoh.settings.ZenohSection``); ``open_session``: replaces
+    ``zenoh.open(zenoh_config(section))`` (tests)."""
+
+    def __init__(self, bridge, runner, workcell, name: str, zenoh_section, *, prefix: str = "teleop_bridge/",
+                 telemetry_hz: float = 50.0, status_hz: float = 4.0, event_queue: int = 10_000,
+                 base_dir=None, open_session: Callable[[], object] | None = None):
+        if not (telemetry_hz > 0.0 and status_hz > 0.0):
+            raise ValueError("telemetry_hz and status_hz must be > 0")
+        self.bridge = bridge
+        self.runner = runner
+        self.name = name
+        self.prefix = prefix
+        self.keys = keys_for(prefix, name)
+        self.section = zenoh_section
+        self.base_dir = base_dir
+        self._open_session = open_session
+        period = bridge.dt
+        self.every = max(1, int(round(1.0 / (telemetry_hz * period))))
+        self.telemetry_period_s = self.every * period     # loop time between two telemetry samples
+        self.tick_s = min(1.0 / telemetry_hz, 1.0 / status_hz, 0.05)
+        self.status_period_s = 1.0 / status_hz
+        self.tap = bridge.add_tap(slots=TAP_SLOTS, every=self.every)
+        self.reader = self.tap.reader()
+        self._events: collections.deque = collections.deque()
+        self.event_capacity = int(event_queue)
+        bridge.log.add_sink(self.put_event)
+        # kinematics for the measured poses: clones, never the loop's (their own pinocchio Data)
+        self.kins = [k.clone() for k in bridge.kins]
+        self.cols = list(bridge.qp.cols)
+        self.robot_names = [k.name for k in bridge.kins]
+        self.pair_names = [pr.name for pr in bridge.pairs]
+        self.rows = self._constraint_rows(bridge.qp)
+        self.config_json = self._config_json(workcell)
+        self.devices = [("slave", d) for d in bridge.slaves] + [("master", pr.master) for pr in bridge.pairs]
+        # counters (read by tests and the status)
+        self.telemetry_sent = 0
+        self.status_sent = 0
+        self.events_sent = 0
+        self.events_dropped = 0
+        self.queries_answered = 0
+        self.query_errors = 0
+        self.publish_us_max = 0.0          # the longest telemetry build + put, in this thread
+        self.error: str | None = None      # why the publisher stopped (None: running or closed)
+        self.session = None
+        self._pubs: dict = {}
+        self._token = None
+        self._queryable = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self.running = False
+
+    # ------------------------------------------------------------------ the loop's side
+    def put_event(self, event) -> None:
+        """The event sink (runs in the cycle): queue ``event`` (O(1)); count it if the queue is
+        full or the publisher has stopped."""
+        if not self.running or len(self._events) >= self.event_capacity:
+            self.events_dropped += 1
+            return
+        self._events.append(event)
+
+    # ------------------------------------------------------------------ start and stop
+    def start(self) -> bool:
+        """Open the session, declare the keys, start the thread. False (and a ``monitor_error``
+        event) if zenoh could not be set up: the bridge runs on without monitoring."""
+        try:
+            self.session = self._open()
+            z = self.session
+            for k in ("status", "events", "telemetry"):
+                self._pubs[k] = z.declare_publisher(self.keys[k])
+            import zenoh
+
+            self._queryable = z.declare_queryable(self.keys["config"], zenoh.handlers.FifoChannel(64))
+            self._token = z.liveliness().declare_token(self.keys["alive"])
+        except Exception as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+            self._close_session()
+            self.bridge.emit(Level.WARNING, "monitor", Code.MONITOR_ERROR,
+                             f"remote monitoring not started: {self.error}; the bridge runs without it")
+            return False
+        self.running = True
+        self._thread = threading.Thread(target=self._run, name="monitor publisher", daemon=True)
+        self._thread.start()
+        return True
+
+    def _open(self):
+        if self._open_session is not None:
+            return self._open_session()
+        import zenoh
+
+        from drivers.crtk_zenoh.session import zenoh_config
+
+        return zenoh.open(zenoh_config(self.section, self.base_dir))
+
+    def close(self, timeout: float = 5.0) -> bool:
+        """Publish what is queued, undeclare the token (monitors see the bridge gone), close the
+        session, join the thread. False if the thread did not end within ``timeout`` s."""
+        if self._closed:
+            return True
+        self._stop.set()
+        ok = True
+        if self._thread is not None:
+            self._thread.join(timeout)
+            ok = not self._thread.is_alive()
+        if ok:
+            self._closed = True
+            self.running = False
+            self._close_session()
+        self.bridge.drain_posted()   # after the loop: a monitor_error posted late is still logged
+        return ok
+
+    def _close_session(self) -> None:
+        z, self.session = self.session, None
+        for obj in (self._token, self._queryable, *self._pubs.values()):
+            try:
+                if obj is not None:
+                    obj.undeclare()
+            except Exception:
+                pass
+        self._token, self._queryable, self._pubs = None, None, {}
+        if z is not None:
+            try:
+                z.close()
+            except Exception:
+                pass
+
+    def summary(self) -> dict:
+        """The publisher's counters (for the run summary)."""
+        return {"keys": dict(self.keys), "running": self.running, "error": self.error,
+                "telemetry_every_cycles": self.every, "telemetry_sent": self.telemetry_sent,
+                "records_missed": self.reader.missed, "status_sent": self.status_sent,
+                "events_sent": self.events_sent, "events_dropped": self.events_dropped,
+                "config_queries": self.queries_answered, "publish_us_max": round(self.publish_us_max, 1)}
+
+    def __enter__(self) -> "MonitorPublisher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ the publisher thread
+    def _run(self) -> None:
+        next_status = 0.0
+        try:
+            while True:
+                stopping = self._stop.wait(self.tick_s)
+                self._send_events()
+                self._send_telemetry()
+                self._answer_queries()
+                now = time.monotonic()
+                if now >= next_status or stopping:
+                    next_status = now + self.status_period_s
+                    self._send_status()
+                if stopping:
+                    self._send_events()
+                    return
+        except Exception as exc:   # zenoh failed (or a bug here): stop publishing, never the loop
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.running = False
+            self.bridge.post_event(Level.WARNING, "monitor", Code.MONITOR_ERROR,
+                                   f"remote monitoring stopped: {self.error}; teleoperation continues")
+            self._close_session()
+
+    def _put(self, key: str, obj: dict) -> None:
+        self._pubs[key].put(json.dumps(obj, allow_nan=False, separators=(",", ":")))
+
+    def _send_events(self) -> None:
+        q = self._events
+        while q:
+            ev = q.popleft()
+            d = ev.as_dict()
+            d["bridge"] = self.name
+            self._put("events", d)
+            self.events_sent += 1
+
+    def _send_telemetry(self) -> None:
+        for rec in self.reader.take(limit=TAKE_LIMIT):
+            t0 = time.perf_counter()
+            self._put("telemetry", self.telemetry_of(rec))
+            self.telemetry_sent += 1
+            self.publish_us_max = max(self.publish_us_max, (time.perf_counter() - t0) * 1e6)
+        # a slow network: skip to the newest (what is left behind is counted by the reader as missed)
+        if self.reader.pending() > TAP_SLOTS // 2:
+            self.reader.missed += self.reader.pending()
+            self.reader.next = self.tap.seq
+
+    def _answer_queries(self) -> None:
+        if self._queryable is None:
+            return
+        while True:
+            q = self._queryable.try_recv()
+            if q is None:
+                return
+            try:
+                q.reply(self.keys["config"], self.config_json)
+                self.queries_answered += 1
+            except Exception:         # a query we cannot answer (its key does not match ours...)
+                self.query_errors += 1
+            finally:
+                try:
+                    q.drop()
+                except Exception:
+                    pass
+
+    def _send_status(self) -> None:
+        self._put("status", self.status())
+        self.status_sent += 1
+
+    # ------------------------------------------------------------------ payloads
+    def telemetry_of(self, rec) -> dict:
+        """The telemetry payload of one cycle record (measured poses on the cloned kinematics)."""
+        robots = {}
+        for i, (k, s) in enumerate(zip(self.kins, self.cols)):
+            q = rec.q_meas[s]
+            t_meas = r_meas = None
+            if np.isfinite(q).all():
+                k.update(q)
+                t_meas, r_meas = _vec(k.t), _vec(k.r)
+            robots[self.robot_names[i]] = {"t_d": _vec(rec.t_d[i]), "r_d": _vec(rec.r_d[i]),
+                                           "t_meas": t_meas, "r_meas": r_meas,
+                                           "q_cmd": _vec(rec.q_cmd[s]), "q_meas": _vec(q)}
+        pairs = {}
+        for p, name in enumerate(self.pair_names):
+            f = rec.force[p]
+            pairs[name] = {"state": _state_name(rec.state[p]), "force_N": _vec(f),
+                           "force_norm_N": _num(math.sqrt(float(f @ f))), "master_pos": _vec(rec.master_pos[p])}
+        constraints = []
+        for j, (name, zone, d_safe, reported) in enumerate(self.rows):
+            if not reported:
+                continue
+            d = float(rec.dist[j]) if j < rec.dist.size else math.nan
+            margin = d - d_safe if zone == "restricted" else d_safe - d
+            constraints.append({"name": name, "zone": zone, "d": _num(d), "d_safe": d_safe, "margin": _num(margin)})
+        return {"schema": SCHEMA_VERSION, "bridge": self.name, "t": _num(rec.t), "cycle": int(rec.cycle),
+                "robots": robots, "pairs": pairs, "constraints": constraints,
+                "qp": {"ok": bool(rec.qp_ok), "status": rec.qp_status, "solver": rec.qp_solver,
+                       "step_us": _num(rec.qp_step_us), "iterations": int(rec.qp_iterations)}}
+
+    def status(self) -> dict:
+        """The status payload: from the newest tap record, the bridge's counters and the loop's
+        statistics over the last ``STATUS_WINDOW`` cycles (no summary over the whole run here)."""
+        b = self.bridge
+        rec = self.reader.latest()
+        pairs = {}
+        for p, name in enumerate(self.pair_names):
+            if rec is None:
+                pairs[name] = {"state": "DISABLED", "force_N": None, "force_norm_N": None}
+            else:
+                f = rec.force[p]
+                pairs[name] = {"state": _state_name(rec.state[p]), "force_N": _vec(f),
+                               "force_norm_N": _num(math.sqrt(float(f @ f)))}
+        devices = []
+        for kind, d in self.devices:
+            st = d.status
+            devices.append({"name": d.name, "kind": kind, "lifecycle": d.lifecycle.value, "ok": bool(st.ok), "message": st.message})
+        qp = None if rec is None or not rec.qp_status else {
+            "ok": bool(rec.qp_ok), "status": rec.qp_status, "solver": rec.qp_solver,
+            "step_us": _num(rec.qp_step_us), "iterations": int(rec.qp_iterations)}
+        return {"schema": SCHEMA_VERSION, "bridge": self.name, "t": _num(b.now), "cycle": int(b.cycle),
+                "state": b.state.name, "fault": b.fault_reason, "pairs": pairs, "loop": self.loop_stats(),
+                "qp": qp, "qp_failures_total": int(b.qp_failures_total), "devices": devices,
+                "publisher": {"telemetry_hz": 1.0 / self.telemetry_period_s, "telemetry_sent": self.telemetry_sent,
+                              "records_missed": self.reader.missed, "events_sent": self.events_sent,
+                              "events_dropped": self.events_dropped}}
+
+    def loop_stats(self) -> dict | None:
+        """Counters over the run, lateness and step time over the last cycles (microseconds)."""
+        if self.runner is None:
+            return None
+        st = self.runner.scheduler.stats
+        out = {"period_s": self.bridge.dt, "cycles": int(st.cycles), "overruns": int(st.overruns),
+               "skipped_slots": int(st.skipped_slots), "window": 0, "lateness_us": None, "step_us": None}
+        n = min(int(st.cycles), st.capacity, STATUS_WINDOW)
+        if n <= 0:
+            return out
+        i = st._idx
+        idx = np.arange(i - n, i) % st.capacity          # the last n cycles of the ring
+        late = st._lateness[idx] / 1e3
+        step = st._total[idx] / 1e3
+        out["window"] = int(n)
+        out["lateness_us"] = {"median": _num(np.median(late)), "p99": _num(np.percentile(late, 99)),
+                              "max": _num(late.max())}
+        out["step_us"] = {"median": _num(np.median(step)), "p99": _num(np.percentile(step, 99)),
+                          "max": _num(step.max())}
+        return out
+
+    @staticmethod
+    def _constraint_rows(qp) -> list[tuple[str, str, float, bool]]:
+        rows = []
+        for c in qp.constraints:
+            for r in range(c.rows):
+                reported = c.reported_rows is None or r in c.reported_rows
+                rows.append((c.names[r], c.zone, float(c.d_safe), reported))
+        return rows
+
+    @staticmethod
+    def _config_json(workcell) -> str:
+        if workcell is None:
+            return "null"
+        return json.dumps(workcell.model_dump(mode="json"), allow_nan=False)
+
+
+def bridge_name(wc) -> str:
+    """The name a workcell's bridge is published under: its ``name``, else its file's stem."""
+    import pathlib
+
+    from . import workcell as W
+
+    if wc.name:
+        return wc.name
+    src = W.source_of(wc)
+    stem = pathlib.Path(src).stem if src and not src.startswith("<") else "teleop-bridge"
+    return "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in stem) or "teleop-bridge"
+
+
+def start_monitoring(wc, bridge, runner=None, open_session=None) -> MonitorPublisher | None:
+    """The workcell's publisher, started (``[monitoring] enabled``), or None. Call it before the
+    runner applies the real-time settings (``Runner.run`` does that after start-up); ``close()``
+    it after the run. A publisher that could not start is returned too (``running`` False,
+    ``error`` says why; a ``monitor_error`` event was emitted)."""
+    from . import workcell as W
+
+    m = wc.monitoring
+    if not m.enabled:
+        return None
+    pub = MonitorPublisher(bridge, runner, wc, bridge_name(wc), m.zenoh or wc.zenoh, prefix=m.prefix,
+                           telemetry_hz=m.telemetry_hz, status_hz=m.status_hz, event_queue=m.event_queue,
+                           base_dir=W.base_dir_of(wc), open_session=open_session)
+    pub.start()
+    return pub
