@@ -1,0 +1,211 @@
+"""deploy/zenoh/: the router's access control and user/password authentication, with real zenoh
+sessions on loopback (the router in this process, every other party a client session of its own,
+each on its own TCP link, so the router checks each link as it would across the lab).
+
+What must hold: a monitor subscribes and queries but its puts on device command keys
+(``PSM1/servo_jp``, ``PSM1/state_command``) and on the bridge's own keys never arrive, while the
+bridge's telemetry reaches it; only the operator user may put on ``teleop_bridge/*/operator/**``;
+a wrong password, an unknown user or no credentials are refused. Each "never arrives" has a
+positive control: the same key from the party that may use it does arrive.
+"""
+import json
+import pathlib
+import threading
+import time
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from bridge import workcell as W  # noqa: E402
+from bridge.scenario_run import run_workcell  # noqa: E402
+from test_fake_dvrk import _free_port  # noqa: E402
+
+ZDIR = pathlib.Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+USERS = ("bridge", "dvrk", "monitor", "operator")
+CLIENT_FILE = {"bridge": "bridge", "dvrk": "sim-dvrk", "monitor": "monitor", "operator": "operator"}
+SETTLE_S = 0.5          # after a marker arrived, how long a denied sample would still have to arrive
+
+
+def _router(tmp_path, port, acl_edit=None):
+    creds = tmp_path / "credentials.txt"
+    # the shipped example passwords (the client files carry the same placeholders)
+    creds.write_text((ZDIR / "credentials.example.txt").read_text())
+    cfg = zenoh.Config.from_file(str(ZDIR / "router.json5"))
+    cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(creds)))
+    if acl_edit is not None:
+        acl = json.loads(cfg.get_json("access_control"))
+        acl_edit(acl)
+        cfg.insert_json5("access_control", json.dumps(acl))
+    return zenoh.open(cfg)
+
+
+def _client_config(who: str, port: int, password: str | None = None, user: str | None = None):
+    cfg = zenoh.Config.from_file(str(ZDIR / f"{CLIENT_FILE[who]}.json5"))
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    if password is not None:
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if user is not None:
+        cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+    return cfg
+
+
+def _client(who, port, **kw):
+    return zenoh.open(_client_config(who, port, **kw))
+
+
+def _wait(pred, timeout, what):
+    t_end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > t_end:
+            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.01)
+
+
+class _Sub:
+    def __init__(self, z, key):
+        self.sub = z.declare_subscriber(key, zenoh.handlers.RingChannel(10_000))
+        self.got: list[tuple[str, str]] = []
+
+    def poll(self):
+        while (s := self.sub.try_recv()) is not None:
+            self.got.append((str(s.key_expr), s.payload.to_bytes().decode()))
+        return self.got
+
+    def payloads(self):
+        return [p for _, p in self.poll()]
+
+
+def _put_until_seen(z, key, sub, payload, timeout=10.0):
+    """Put ``payload`` on ``key`` until ``sub`` has it (declarations take a moment to spread)."""
+    t_end = time.monotonic() + timeout
+    while payload not in sub.payloads():
+        if time.monotonic() > t_end:
+            pytest.fail(f"{payload!r} on {key} never arrived (the positive control)")
+        z.put(key, payload)
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def lab(tmp_path):
+    port = _free_port()
+    router = _router(tmp_path, port)
+    sessions = {}
+    try:
+        for u in USERS:
+            sessions[u] = _client(u, port)
+        sessions["dvrk2"] = _client("dvrk", port)
+        sessions["watcher"] = _client("monitor", port)   # another monitor, watching the status
+        yield port, router, sessions
+    finally:
+        for z in sessions.values():
+            z.close()
+        router.close()
+
+
+def _denied_puts_never_arrive(sessions, puts, subs, markers):
+    """Each (session, key, payload) in ``puts`` is put 20 times; then every marker (a put that is
+    allowed, to a subscriber in ``subs``) is put until it arrives, and SETTLE_S more is waited."""
+    for z, key, payload in puts:
+        for _ in range(20):
+            z.put(key, payload)
+    for z, key, sub, payload in markers:
+        _put_until_seen(z, key, sub, payload)
+    time.sleep(SETTLE_S)
+    return {name: s.payloads() for name, s in subs.items()}
+
+
+def test_a_monitor_cannot_command_a_device_or_put_on_the_bridge_keys(lab):
+    port, _, s = lab
+    subs = {"servo_jp": _Sub(s["dvrk"], "PSM1/servo_jp"), "state_command": _Sub(s["dvrk"], "PSM1/state_command"),
+            "status": _Sub(s["watcher"], "teleop_bridge/lab/status"),
+            "operator": _Sub(s["bridge"], "teleop_bridge/lab/operator/**")}
+    # positive controls first: the bridge commands the arm, publishes its status; the operator
+    # enables the bridge
+    _put_until_seen(s["bridge"], "PSM1/servo_jp", subs["servo_jp"], "bridge-servo")
+    _put_until_seen(s["bridge"], "PSM1/state_command", subs["state_command"], "bridge-enable")
+    _put_until_seen(s["bridge"], "teleop_bridge/lab/status", subs["status"], "bridge-status")
+    _put_until_seen(s["operator"], "teleop_bridge/lab/operator/enable", subs["operator"], "operator-enable")
+    m = s["monitor"]
+    got = _denied_puts_never_arrive(s, [
+        (m, "PSM1/servo_jp", "monitor-servo"), (m, "PSM1/state_command", "monitor-enable"),
+        (m, "teleop_bridge/lab/status", "monitor-status"), (m, "teleop_bridge/lab/operator/enable", "monitor-op"),
+        # the operator may enable the bridge but not command an arm directly either
+        (s["operator"], "PSM1/servo_jp", "operator-servo"),
+        (s["operator"], "teleop_bridge/lab/status", "operator-status"),
+        # nor may the dVRK side command itself or another arm
+        # (another process of the dVRK side: a session's own subscribers get its puts locally)
+        (s["dvrk2"], "PSM1/servo_jp", "dvrk-servo"),
+    ], subs, [(s["bridge"], "PSM1/servo_jp", subs["servo_jp"], "marker-servo"),
+              (s["bridge"], "PSM1/state_command", subs["state_command"], "marker-cmd"),
+              (s["bridge"], "teleop_bridge/lab/status", subs["status"], "marker-status"),
+              (s["operator"], "teleop_bridge/lab/operator/enable", subs["operator"], "marker-op")])
+    assert got["servo_jp"] and set(got["servo_jp"]) == {"bridge-servo", "marker-servo"}
+    assert set(got["state_command"]) == {"bridge-enable", "marker-cmd"}
+    assert set(got["status"]) == {"bridge-status", "marker-status"}
+    assert set(got["operator"]) == {"operator-enable", "marker-op"}
+
+
+def test_the_monitor_still_gets_a_bridges_telemetry_status_events_and_config(lab, tmp_path):
+    """A simulated run whose publisher is the ``bridge`` user (deploy/zenoh/bridge.json5 through
+    ``[monitoring.zenoh] config_file``), watched by the ``monitor`` user through the router."""
+    port, _, s = lab
+    m = s["monitor"]
+    subs = {k: _Sub(m, f"teleop_bridge/*/{k}") for k in ("telemetry", "status", "events")}
+    alive = m.liveliness().declare_subscriber("teleop_bridge/*/alive", zenoh.handlers.FifoChannel(100))
+    wc = W.load(W.shipped("dvrk-priority"), {
+        "duration_s": 3.0, "name": "lab", "monitoring.enabled": True,
+        "monitoring.zenoh": {"config_file": str(ZDIR / "bridge.json5"), "mode": "client",
+                             "connect": [f"tcp/127.0.0.1:{port}"]}})
+    out = {}
+    th = threading.Thread(target=lambda: out.update(res=run_workcell(wc)), daemon=True)
+    th.start()
+    config = []
+    t_end = time.monotonic() + 60.0
+    while th.is_alive() and not config and time.monotonic() < t_end:
+        config = [json.loads(r.ok.payload.to_bytes()) for r in m.get("teleop_bridge/lab/config", timeout=1.0)
+                  if r.ok is not None]
+        time.sleep(0.05)
+    th.join(120.0)
+    assert not th.is_alive()
+    time.sleep(SETTLE_S)
+    assert out["res"].summary["monitoring"]["error"] is None
+    assert config and config[0]["name"] == "lab"
+    tel = [json.loads(p) for p in subs["telemetry"].payloads()]
+    assert len(tel) >= 20 and tel[-1]["bridge"] == "lab"
+    assert subs["status"].payloads() and subs["events"].payloads()
+    kinds = []
+    while (x := alive.try_recv()) is not None:
+        kinds.append(x.kind)
+    assert zenoh.SampleKind.PUT in kinds and kinds[-1] == zenoh.SampleKind.DELETE
+
+
+@pytest.mark.parametrize("who, kw", [("monitor", {"password": "wrong"}), ("bridge", {"password": ""}),
+                                     ("monitor", {"user": "intruder"})])
+def test_a_wrong_password_or_user_is_refused(tmp_path, who, kw):
+    port = _free_port()
+    router = _router(tmp_path, port)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(Exception):      # zenoh.ZError: no link accepted (client mode)
+            _client(who, port, **kw).close()
+        assert time.monotonic() - t0 < 30.0
+        ok = _client(who, port)             # the right credentials are accepted on the same router
+        ok.close()
+    finally:
+        router.close()
+
+
+def test_no_credentials_at_all_are_refused(tmp_path):
+    port = _free_port()
+    router = _router(tmp_path, port)
+    try:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        with pytest.raises(Exception):
+            zenoh.open(cfg).close()
+    finally:
+        router.close()
