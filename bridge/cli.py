@@ -4,7 +4,7 @@
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge bench controller|loop|soak|zenoh
-  teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
+  teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--zenoh-config FILE] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
 
 SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
@@ -417,8 +417,16 @@ def _sim_dvrk(args) -> int:
         except ValueError as exc:
             print(f"teleop-bridge: --inject {inj.text}: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    if args.zenoh_config:
+        from sim_backends.fake_dvrk import own_zenoh_config
+
+        try:
+            own_zenoh_config(args.zenoh_config, wc.zenoh, args.listen)
+        except ValueError as exc:
+            print(f"teleop-bridge: --zenoh-config: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     try:
-        fake.open(args.listen)
+        fake.open(args.listen, config_file=args.zenoh_config)
     except ValueError as exc:        # no endpoint to serve on
         print(f"teleop-bridge: configuration error: {args.config}: zenoh: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -501,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "deploy/configs/dvrk-zenoh.toml)")
     f.add_argument("--listen", type=_endpoint_arg,
                    help="zenoh endpoint to listen on (default: the workcell's [zenoh] connect[0])")
+    f.add_argument("--zenoh-config", metavar="FILE",
+                   help="the fake's own zenoh JSON5 file (mode, endpoints, user/password), e.g. "
+                        "deploy/zenoh/sim-dvrk.json5 to serve through the lab router; multicast scouting stays off")
     f.add_argument("--rate", type=_rate_arg, default=1000.0, help="loop rate in Hz (default 1000)")
     f.add_argument("--ros-period", type=_ros_period_arg, default=0.001,
                    help="period of the data streams in s (default 0.001; 0.01 is the dVRK console's default)")

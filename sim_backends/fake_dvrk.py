@@ -853,6 +853,44 @@ def zenoh_config(section: ZenohSection, listen: list[str], connect: list[str], b
     return cfg
 
 
+def own_zenoh_config(path: str | pathlib.Path, section: ZenohSection, listen: str | None = None):
+    """The fake's session from its own zenoh JSON5 file (``sim-dvrk --zenoh-config``, e.g.
+    deploy/zenoh/sim-dvrk.json5: a client of the lab router with its user and password): mode,
+    endpoints and credentials from the file, ``listen`` if given, multicast scouting off, the
+    section's lease. Returns (config, mode, listen endpoints, connect endpoints); ValueError when
+    the file cannot be read or names no endpoint."""
+    import zenoh
+
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such file")
+    try:
+        cfg = zenoh.Config.from_file(str(p))
+    except Exception as exc:
+        raise ValueError(f"{p}: not a zenoh configuration: {exc}") from None
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps([listen]))
+    cfg.insert_json5("transport/link/tx/lease", json.dumps(int(round(section.lease_s * 1000))))
+
+    def get(key, default):
+        try:
+            v = json.loads(cfg.get_json(key))
+        except Exception:
+            return default
+        return default if v is None else v
+
+    mode = get("mode", "peer")
+    lst, con = get("listen/endpoints", []), get("connect/endpoints", [])
+    if isinstance(lst, dict):     # per-mode form {router: [...], peer: [...], client: [...]}
+        lst = lst.get(mode, [])
+    if isinstance(con, dict):
+        con = con.get(mode, [])
+    if not (lst or con):
+        raise ValueError(f"{p}: no listen or connect endpoint (sim-dvrk uses explicit endpoints only)")
+    return cfg, mode, list(lst), list(con)
+
+
 def _stderr_log(text: str) -> None:
     sys.stderr.write(f"sim-dvrk: {text}\n")
     sys.stderr.flush()
@@ -943,14 +981,21 @@ class FakeDvrk:
             d._streams_named(inj.stream)
 
     # -- session
-    def open(self, listen: str | None = None) -> None:
+    def open(self, listen: str | None = None, config_file: str | None = None) -> None:
+        """Open the session: on the workcell's endpoints (``serving_endpoints``), or with
+        ``config_file`` from that zenoh file (``own_zenoh_config``)."""
         import zenoh
 
         section = self.wc.zenoh
-        self.listen, self.connect = serving_endpoints(section, listen)
+        mode = "peer"
+        if config_file:
+            cfg, mode, self.listen, self.connect = own_zenoh_config(config_file, section, listen)
+        else:
+            self.listen, self.connect = serving_endpoints(section, listen)
+            cfg = zenoh_config(section, self.listen, self.connect, W.base_dir_of(self.wc))
         if section.multicast_scouting:
             self.log("[zenoh] multicast_scouting = true is ignored: sim-dvrk uses explicit endpoints only")
-        self.session = z = zenoh.open(zenoh_config(section, self.listen, self.connect, W.base_dir_of(self.wc)))
+        self.session = z = zenoh.open(cfg)
         try:
             for d in self.devices:
                 d.open(z)
@@ -970,7 +1015,7 @@ class FakeDvrk:
                 self.log(f"{key}: shared by {names} (the console's one pedal): its buttons are the OR of theirs")
         where = ", ".join([f"listening on {e}" for e in self.listen] + [f"connecting to {e}" for e in self.connect])
         tokens = [d.keys.liveliness for d in self.devices if d.token is not None]
-        self.log(f"zenoh session {str(z.zid())}: peer, multicast scouting off, {where}, lease "
+        self.log(f"zenoh session {str(z.zid())}: {mode}, multicast scouting off, {where}, lease "
                  f"{section.lease_s:g} s; liveliness tokens: {', '.join(tokens) or 'none'}")
 
     def close(self) -> None:

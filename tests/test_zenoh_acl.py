@@ -209,3 +209,87 @@ def test_no_credentials_at_all_are_refused(tmp_path):
             zenoh.open(cfg).close()
     finally:
         router.close()
+
+
+def test_the_fake_dvrk_behind_the_router_obeys_the_bridge_and_never_sees_a_monitors_command(tmp_path):
+    """``sim-dvrk --zenoh-config`` (deploy/zenoh/sim-dvrk.json5, user dvrk) served through the
+    router: the monitor's ``PSM1/state_command`` (enable) and ``PSM1/servo_jp`` never reach the
+    arm (it stays DISABLED; its counters show none received), the bridge user's enable does."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from conftest import shipped_variant
+    from drivers.crtk_zenoh import cdr
+    from test_fake_dvrk import _header
+
+    port = _free_port()
+    router = _router(tmp_path, port)
+    zcfg = tmp_path / "sim-dvrk.json5"
+    zcfg.write_text((ZDIR / "sim-dvrk.json5").read_text().replace("tcp/ROUTER-HOST:7447", f"tcp/127.0.0.1:{port}"))
+    cfg = shipped_variant(tmp_path, "dvrk-zenoh")
+    stats, err = tmp_path / "stats.json", tmp_path / "stderr.txt"
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(repo), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    with err.open("w") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim-dvrk", "--config", str(cfg), "--zenoh-config",
+                                 str(zcfg), "--stats", str(stats), "--heartbeat-ms", "1000", "--duration", "120"],
+                                stdout=subprocess.DEVNULL, stderr=f, cwd=tmp_path, env=env)
+    bridge = monitor = None
+    try:
+        bridge, monitor = _client("bridge", port), _client("monitor", port)
+        state = bridge.declare_subscriber("PSM1/operating_state", zenoh.handlers.RingChannel(100))
+        seen = []
+
+        def states():
+            while (x := state.try_recv()) is not None:
+                seen.append(cdr.OperatingState.decode(x.payload.to_bytes()).state)
+            return seen
+        _wait(lambda: proc.poll() is not None or states(), 90.0, "PSM1/operating_state through the router")
+        assert proc.poll() is None, err.read_text()
+        assert "client, multicast scouting off, connecting to tcp/127.0.0.1" in err.read_text()
+        assert seen[-1] == "DISABLED"
+        q = np.zeros(6)
+        for _ in range(20):
+            monitor.put("PSM1/state_command", cdr.StringStamped(_header(), "enable").encode())
+            monitor.put("PSM1/servo_jp", cdr.JointState(_header(), [], q, np.zeros(6)).encode())
+            time.sleep(0.02)
+        time.sleep(1.0)
+        seen.clear()
+        _wait(lambda: len(states()) >= 3, 10.0, "operating_state after the monitor's enable")
+        assert set(seen) == {"DISABLED"}, seen
+        bridge.put("PSM1/state_command", cdr.StringStamped(_header(), "enable").encode())   # the control
+        _wait(lambda: "ENABLED" in states(), 10.0, "ENABLED after the bridge's enable")
+        bridge.put("PSM1/servo_jp", cdr.JointState(_header(), [], q, np.zeros(6)).encode())  # the control
+        time.sleep(1.0)
+    finally:
+        for z in (bridge, monitor):
+            if z is not None:
+                z.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        router.close()
+    dev = json.loads(stats.read_text())["devices"]["PSM1"]
+    # the bridge's one enable and one setpoint; none of the monitor's 20 of each
+    assert dev["received"].get("state_command", 0) == 1, dev["received"]
+    assert dev["received"].get("servo_jp", 0) == 1, dev["received"]
+
+
+def test_sim_dvrk_refuses_a_zenoh_config_it_cannot_use(tmp_path):
+    from bridge import cli
+
+    cfg = pathlib.Path(__file__).resolve().parents[1] / "deploy" / "configs" / "dvrk-zenoh.toml"
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'client', connect: { endpoints: [] }, listen: { endpoints: [] } }")
+    assert cli.main(["sim-dvrk", "--config", str(cfg), "--zenoh-config", str(bad), "--duration", "1"]) == cli.EXIT_USAGE
+    assert cli.main(["sim-dvrk", "--config", str(cfg), "--zenoh-config", str(tmp_path / "none.json5"),
+                     "--duration", "1"]) == cli.EXIT_USAGE
+    bad.write_text("{ mode: ")
+    assert cli.main(["sim-dvrk", "--config", str(cfg), "--zenoh-config", str(bad), "--duration", "1"]) == cli.EXIT_USAGE
