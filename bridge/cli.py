@@ -3,6 +3,7 @@
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
+  teleop-bridge monitor [--connect ENDPOINT] [--zenoh-config FILE] [NAME...]   (live view; Ctrl-C quits)
   teleop-bridge bench controller|loop|soak|zenoh
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--zenoh-config FILE] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
@@ -453,6 +454,45 @@ def _sim_dvrk(args) -> int:
     return EXIT_OK
 
 
+def _monitor(args) -> int:
+    from .monitor_view import main as monitor_main
+
+    if args.zenoh_config:
+        import pathlib as _p
+
+        if not _p.Path(args.zenoh_config).is_file():
+            print(f"teleop-bridge: --zenoh-config: {args.zenoh_config}: no such file", file=sys.stderr)
+            return EXIT_USAGE
+    connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+    try:
+        return monitor_main(connect, args.names, config_file=args.zenoh_config, prefix=args.prefix,
+                            find_timeout_s=args.find_timeout, duration_s=args.duration)
+    except KeyboardInterrupt:
+        return EXIT_OK
+    except Exception as exc:   # zenoh.ZError: the session cannot be opened (a bad file, refused credentials)
+        print(f"teleop-bridge: monitor: cannot open the zenoh session on {', '.join(connect) or args.zenoh_config}: "
+              f"{exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _prefix_arg(text: str) -> str:
+    """argparse type: a key prefix ending in / (teleop_bridge/)."""
+    import re
+
+    if not re.fullmatch(r"([A-Za-z0-9_-]+/)+", text):
+        raise argparse.ArgumentTypeError(f"expected a key prefix such as teleop_bridge/, found {text!r}")
+    return text
+
+
+def _name_arg(text: str) -> str:
+    """argparse type: a bridge name (one key segment, no wildcards)."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.-]{0,63}", text):
+        raise argparse.ArgumentTypeError(f"expected a bridge name (a letter, then letters, digits, _ . -), found {text!r}")
+    return text
+
+
 def _bench(args) -> int:
     from . import bench
 
@@ -495,6 +535,20 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a configuration file")
     c.add_argument("file")
     c.set_defaults(func=_check_config)
+    mo = sub.add_parser("monitor", help="a live terminal view of bridges over zenoh (state, forces, constraint "
+                        "margins, loop lateness, events); Ctrl-C quits")
+    mo.add_argument("names", nargs="*", type=_name_arg, metavar="NAME",
+                    help="bridges to watch (default: every bridge found)")
+    mo.add_argument("--connect", type=_endpoint_arg, action="append",
+                    help="zenoh endpoint to connect to, repeatable (default tcp/127.0.0.1:7447)")
+    mo.add_argument("--zenoh-config", metavar="FILE",
+                    help="zenoh JSON5 file (e.g. deploy/zenoh/monitor.json5: the lab router, user/password)")
+    mo.add_argument("--prefix", type=_prefix_arg, default="teleop_bridge/", help="key prefix (default teleop_bridge/)")
+    mo.add_argument("--find-timeout", type=_float_arg("seconds", "expected seconds", "expected seconds in (0, 600]",
+                                                      lambda v: 0.0 < v <= 600.0), default=3.0,
+                    help="a named bridge without a liveliness token after this long is NOT FOUND (default 3 s)")
+    mo.add_argument("--duration", type=_seconds_arg, help="quit after this many seconds (default: at Ctrl-C)")
+    mo.set_defaults(func=_monitor)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
     b.add_argument("what", choices=["controller", "loop", "soak", "zenoh"])
     b.add_argument("--driver", choices=["mock", "crtk_zenoh"], default="mock",

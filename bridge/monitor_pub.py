@@ -42,6 +42,7 @@ __all__ = ["MonitorPublisher", "start_monitoring", "keys_for", "SCHEMA_VERSION",
 SCHEMA_VERSION = 1
 STATUS_WINDOW = 1000      # cycles the status's loop statistics are taken over (1 s at 1 kHz)
 TAP_SLOTS = 64            # records the tap holds for this thread (about 1 s at 50 Hz)
+RECENT_EVENTS = 10        # the last events, repeated in every status (a monitor that joins late sees them)
 TAKE_LIMIT = 8            # records published per tick at most (a slow network drops, never queues)
 
 
@@ -107,6 +108,8 @@ class MonitorPublisher:
         self.cols = list(bridge.qp.cols)
         self.robot_names = [k.name for k in bridge.kins]
         self.pair_names = [pr.name for pr in bridge.pairs]
+        self.pair_devices = [(pr.master.name, bridge.kins[pr.robot].name) for pr in bridge.pairs]
+        self.recent: collections.deque = collections.deque(maxlen=RECENT_EVENTS)   # for late-joining monitors
         self.rows = self._constraint_rows(bridge.qp)
         self.config_json = self._config_json(workcell)
         self.devices = [("slave", d) for d in bridge.slaves] + [("master", pr.master) for pr in bridge.pairs]
@@ -248,6 +251,7 @@ class MonitorPublisher:
             ev = q.popleft()
             d = ev.as_dict()
             d["bridge"] = self.name
+            self.recent.append(d)
             self._put("events", d)
             self.events_sent += 1
 
@@ -321,12 +325,14 @@ class MonitorPublisher:
         rec = self.reader.latest()
         pairs = {}
         for p, name in enumerate(self.pair_names):
+            master, robot = self.pair_devices[p]
             if rec is None:
-                pairs[name] = {"state": "DISABLED", "force_N": None, "force_norm_N": None}
+                pairs[name] = {"master": master, "robot": robot, "state": "DISABLED", "force_N": None,
+                               "force_norm_N": None}
             else:
                 f = rec.force[p]
-                pairs[name] = {"state": _state_name(rec.state[p]), "force_N": _vec(f),
-                               "force_norm_N": _num(math.sqrt(float(f @ f)))}
+                pairs[name] = {"master": master, "robot": robot, "state": _state_name(rec.state[p]),
+                               "force_N": _vec(f), "force_norm_N": _num(math.sqrt(float(f @ f)))}
         devices = []
         for kind, d in self.devices:
             st = d.status
@@ -337,6 +343,7 @@ class MonitorPublisher:
         return {"schema": SCHEMA_VERSION, "bridge": self.name, "t": _num(b.now), "cycle": int(b.cycle),
                 "state": b.state.name, "fault": b.fault_reason, "pairs": pairs, "loop": self.loop_stats(),
                 "qp": qp, "qp_failures_total": int(b.qp_failures_total), "devices": devices,
+                "recent_events": list(self.recent),
                 "publisher": {"telemetry_hz": 1.0 / self.telemetry_period_s, "telemetry_sent": self.telemetry_sent,
                               "records_missed": self.reader.missed, "events_sent": self.events_sent,
                               "events_dropped": self.events_dropped}}
