@@ -97,47 +97,136 @@ def _quadprog_time(qp) -> float:
     return (time.perf_counter() - t) * 1e6
 
 
-def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
-    """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
-    (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
-    CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted."""
+def _mock_infant_bridge(clock, period_s: float):
+    """The infant controller with mock slaves and two mock masters circling (bench loop)."""
     from drivers import create
     from sim_backends.scenes import infant_scene
 
+    from .teleop import Bridge, PairConfig, TeleopParams
+
+    sc = infant_scene()
+    t0, r0 = sc.home_targets()
+    slaves = [create("slave", "mock", name=k.name, n_joints=k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
+    masters = [create("master", "mock", name=f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
+                      trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
+                                                                  0.01 * math.sin(0.5 * t)]), r)))
+               for i, r in enumerate(r0)]
+    pairs = [PairConfig(f"p{i}", m.name, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
+    return Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=period_s))
+
+
+def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False, rounds: int = 1,
+         switch_interval: float | None = None, modes: tuple[str, ...] | None = None,
+         align: bool = True) -> dict:
+    """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
+    (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
+    CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted
+    (``modes`` picks among them).
+
+    ``telemetry``: each mode runs without and with the remote-monitoring publisher
+    (``bridge.monitor_pub``, 50 Hz telemetry, 4 Hz status, sent over loopback zenoh to a
+    subscriber session in this process), ``rounds`` times, alternating which goes first; the
+    lateness figures pool the rounds, ``p99_lateness_increase_us`` is with minus without.
+    ``switch_interval``: ``sys.setswitchinterval`` for the bench (restored after); ``align``
+    False: the publisher does not wait for the loop's idle window (``MonitorPublisher``)."""
     from .clock import RealClock
     from .realtime import RealtimeSettings, fifo_permitted
     from .runtime import LoopConfig, Runner
-    from .teleop import Bridge, PairConfig, TeleopParams
 
     runs = {"default": RealtimeSettings(freeze_gc=True)}
     if fifo_permitted():
         runs["fifo"] = RealtimeSettings.recommended()
-    out = {}
-    for label, rt in runs.items():
-        sc = infant_scene()
-        clock = RealClock()
-        t0, r0 = sc.home_targets()
-        slaves = [create("slave", "mock", name=k.name, n_joints=k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
-        masters = [create("master", "mock", name=f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
-                          trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
-                                                                      0.01 * math.sin(0.5 * t)]), r)))
-                   for i, r in enumerate(r0)]
-        pairs = [PairConfig(f"p{i}", m.name, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
-        bridge = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=period_s))
-        runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
-                                           simulated=False), clock)
-        stats = runner.run(seconds)
-        s = stats.summary()
-        cycles = s["cycles"]
-        out[label] = {
-            "cycles": cycles, "overruns": s["overruns"], "skipped_slots": s["skipped_slots"],
-            "overrun_pct": round(100.0 * s["overruns"] / max(1, cycles), 3),
-            "lateness_us": s["lateness_us"], "phases_us": s["phases_us"],
-            "settings": runner.applied_settings,
-            "final_state": bridge.state.name,
-            "qp_failures": bridge.qp_failures_total,
-        }
+    if modes is not None:
+        runs = {k: v for k, v in runs.items() if k in modes}
+    old_interval = sys.getswitchinterval()
+    if switch_interval is not None:
+        sys.setswitchinterval(switch_interval)
+    sink = _TelemetrySink() if telemetry else None
+    pooled: dict[str, list] = {}
+    out: dict = {"switch_interval_s": sys.getswitchinterval(), "rounds": rounds, "publisher_aligned": align}
+    try:
+        for rnd in range(rounds):
+            for label, rt in runs.items():
+                order = (False, True) if telemetry else (False,)
+                if telemetry and rnd % 2:
+                    order = order[::-1]
+                for tel in order:
+                    key = label + ("+telemetry" if tel else "")
+                    clock = RealClock()
+                    bridge = _mock_infant_bridge(clock, period_s)
+                    runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
+                                                       simulated=False), clock)
+                    pub = sink.publisher(bridge, runner, align) if tel else None
+                    try:
+                        stats = runner.run(seconds)
+                    finally:
+                        if pub is not None:
+                            pub.close()
+                    s = stats.summary()
+                    pooled.setdefault(key, []).append(stats.samples()["lateness_ns"])
+                    cycles = s["cycles"]
+                    prev = out.get(key, {"cycles": 0, "overruns": 0, "skipped_slots": 0, "p99_lateness_us_by_round": []})
+                    out[key] = {
+                        "cycles": prev["cycles"] + cycles, "overruns": prev["overruns"] + s["overruns"],
+                        "skipped_slots": prev["skipped_slots"] + s["skipped_slots"],
+                        "p99_lateness_us_by_round": prev["p99_lateness_us_by_round"]
+                        + [round(s["lateness_us"]["p99"], 1)],
+                        "phases_us": s["phases_us"], "settings": runner.applied_settings,
+                        "final_state": bridge.state.name, "qp_failures": bridge.qp_failures_total,
+                    }
+                    if pub is not None:
+                        out[key]["publisher"] = pub.summary()
+    finally:
+        sys.setswitchinterval(old_interval)
+        if sink is not None:
+            sink.close()
+    for key, arrays in pooled.items():
+        lat = np.concatenate(arrays) / 1e3
+        o = out[key]
+        o["overrun_pct"] = round(100.0 * o["overruns"] / max(1, o["cycles"]), 3)
+        o["lateness_us"] = {"median": round(_pct(lat, 50), 1), "p99": round(_pct(lat, 99), 1),
+                            "p99.9": round(_pct(lat, 99.9), 1), "max": round(float(lat.max()), 1)}
+    for label in runs:
+        if telemetry and label in out and label + "+telemetry" in out:
+            out[label + "+telemetry"]["p99_lateness_increase_us"] = round(
+                out[label + "+telemetry"]["lateness_us"]["p99"] - out[label]["lateness_us"]["p99"], 1)
     return out
+
+
+class _TelemetrySink:
+    """A zenoh subscriber session on loopback for the bench's publishers (a ring channel of 1: the
+    samples are received by zenoh's threads and dropped, no Python runs per sample)."""
+
+    def __init__(self):
+        import json
+        import socket
+
+        import zenoh
+
+        with socket.socket() as so:
+            so.bind(("127.0.0.1", 0))
+            self.port = so.getsockname()[1]
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"peer"')
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{self.port}"]))
+        self.z = zenoh.open(cfg)
+        self.sub = self.z.declare_subscriber("teleop_bridge/**", zenoh.handlers.RingChannel(1))
+
+    def publisher(self, bridge, runner, align: bool = True):
+        from drivers.crtk_zenoh.settings import ZenohSection
+
+        from .monitor_pub import MonitorPublisher
+
+        pub = MonitorPublisher(bridge, runner, None, "bench", ZenohSection(connect=[f"tcp/127.0.0.1:{self.port}"]),
+                               align_to_loop=align)
+        if not pub.start():
+            raise RuntimeError(f"bench: the telemetry publisher did not start: {pub.error}")
+        return pub
+
+    def close(self):
+        self.sub.undeclare()
+        self.z.close()
 
 
 # ----------------------------------------------------------------------------- soak

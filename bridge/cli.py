@@ -4,7 +4,7 @@
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge monitor [--connect ENDPOINT] [--zenoh-config FILE] [NAME...]   (live view; Ctrl-C quits)
-  teleop-bridge bench controller|loop|soak|zenoh
+  teleop-bridge bench controller|loop|soak|zenoh|gil  [loop: --telemetry --rounds N --switch-interval S]
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--zenoh-config FILE] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
 
@@ -508,8 +508,14 @@ def _bench(args) -> int:
         from .bench_zenoh import loop_crtk_zenoh
 
         out = loop_crtk_zenoh(seconds=args.seconds)
+    elif args.what == "gil":
+        from .bench_monitor import gil
+
+        out = gil(seconds=args.seconds, switch_interval=args.switch_interval)
     else:
-        out = bench.loop(seconds=args.seconds)
+        out = bench.loop(seconds=args.seconds, telemetry=args.telemetry, rounds=args.rounds,
+                         switch_interval=args.switch_interval, modes=tuple(args.mode) if args.mode else None,
+                         align=not args.no_align)
     print(json.dumps(out, indent=2))
     return EXIT_OK
 
@@ -550,10 +556,20 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--duration", type=_seconds_arg, help="quit after this many seconds (default: at Ctrl-C)")
     mo.set_defaults(func=_monitor)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh"])
+    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "gil"])
     b.add_argument("--driver", choices=["mock", "crtk_zenoh"], default="mock",
                    help="loop: mock devices (default), or crtk_zenoh against sim-dvrk in another process "
                         "(reported next to the mock run)")
+    b.add_argument("--telemetry", action="store_true",
+                   help="loop: each run without and with the remote-monitoring publisher (zenoh on loopback)")
+    b.add_argument("--no-align", action="store_true",
+                   help="loop --telemetry: the publisher does not wait for the loop's idle part of the period")
+    b.add_argument("--rounds", type=_steps_arg, default=1, help="loop --telemetry: rounds of off/on (alternating)")
+    b.add_argument("--mode", action="append", choices=["default", "fifo"],
+                   help="loop: only these (default: default, and fifo where permitted)")
+    b.add_argument("--switch-interval", type=_float_arg("seconds", "expected seconds", "expected seconds in [1e-6, 0.1]",
+                                                        lambda v: 1e-6 <= v <= 0.1),
+                   help="loop, gil: sys.setswitchinterval for the bench (Python's default 0.005)")
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
     b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
     b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")

@@ -43,6 +43,8 @@ SCHEMA_VERSION = 1
 STATUS_WINDOW = 1000      # cycles the status's loop statistics are taken over (1 s at 1 kHz)
 TAP_SLOTS = 64            # records the tap holds for this thread (about 1 s at 50 Hz)
 RECENT_EVENTS = 10        # the last events, repeated in every status (a monitor that joins late sees them)
+GUARD_S = 150e-6          # s: no piece of work starts this close before the loop's next wake-up
+PIECE_MIN_S = 100e-6      # s: an idle window shorter than this is not waited for
 TAKE_LIMIT = 8            # records published per tick at most (a slow network drops, never queues)
 
 
@@ -82,7 +84,7 @@ class MonitorPublisher:
 
     def __init__(self, bridge, runner, workcell, name: str, zenoh_section, *, prefix: str = "teleop_bridge/",
                  telemetry_hz: float = 50.0, status_hz: float = 4.0, event_queue: int = 10_000,
-                 base_dir=None, open_session: Callable[[], object] | None = None):
+                 base_dir=None, open_session: Callable[[], object] | None = None, align_to_loop: bool = True):
         if not (telemetry_hz > 0.0 and status_hz > 0.0):
             raise ValueError("telemetry_hz and status_hz must be > 0")
         self.bridge = bridge
@@ -93,13 +95,20 @@ class MonitorPublisher:
         self.section = zenoh_section
         self.base_dir = base_dir
         self._open_session = open_session
+        # Each piece of work (a payload built, a payload encoded and sent) starts in the loop's
+        # idle part of its period, after its step and not within GUARD_S of its next deadline:
+        # the GIL is then free, and a piece that holds it (FK, json.dumps) rarely delays a wake-up.
+        self.align_to_loop = bool(align_to_loop)
+        self._busy_s = 0.5 * bridge.dt      # where the loop's step usually ends in its period
+        self.idle_waits = 0
         period = bridge.dt
         self.every = max(1, int(round(1.0 / (telemetry_hz * period))))
         self.telemetry_period_s = self.every * period     # loop time between two telemetry samples
         self.tick_s = min(1.0 / telemetry_hz, 1.0 / status_hz, 0.05)
         self.status_period_s = 1.0 / status_hz
         self.tap = bridge.add_tap(slots=TAP_SLOTS, every=self.every)
-        self.reader = self.tap.reader()
+        self.reader = self.tap.reader()           # telemetry: every record, in order
+        self.status_reader = self.tap.reader()    # status: the newest (latest() skips; its own reader)
         self._events: collections.deque = collections.deque()
         self.event_capacity = int(event_queue)
         bridge.log.add_sink(self.put_event)
@@ -211,7 +220,8 @@ class MonitorPublisher:
                 "telemetry_every_cycles": self.every, "telemetry_sent": self.telemetry_sent,
                 "records_missed": self.reader.missed, "status_sent": self.status_sent,
                 "events_sent": self.events_sent, "events_dropped": self.events_dropped,
-                "config_queries": self.queries_answered, "publish_us_max": round(self.publish_us_max, 1)}
+                "config_queries": self.queries_answered, "publish_us_max": round(self.publish_us_max, 1),
+                "idle_waits": self.idle_waits}
 
     def __enter__(self) -> "MonitorPublisher":
         return self
@@ -243,7 +253,25 @@ class MonitorPublisher:
             self._close_session()
 
     def _put(self, key: str, obj: dict) -> None:
-        self._pubs[key].put(json.dumps(obj, allow_nan=False, separators=(",", ":")))
+        self._idle()
+        text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
+        self._pubs[key].put(text)          # zenoh's put releases the GIL while it sends
+
+    def _idle(self) -> None:
+        """Wait (GIL released) until the loop is in the idle part of its period (real clock)."""
+        r = self.runner
+        if not self.align_to_loop or r is None or r.clock.simulated or r.scheduler.t0 is None:
+            return
+        period, t0, clock = r.scheduler.period_s, r.scheduler.t0, r.clock
+        start, end = min(self._busy_s, period), period - GUARD_S
+        if end - start < PIECE_MIN_S:
+            return
+        for _ in range(3):
+            phase = (clock.now() - t0) % period
+            if start - 5e-6 <= phase <= end:   # (5 us: float rounding of the phase)
+                return
+            self.idle_waits += 1
+            time.sleep(start - phase if phase < start else period - phase + start)
 
     def _send_events(self) -> None:
         q = self._events
@@ -258,6 +286,7 @@ class MonitorPublisher:
     def _send_telemetry(self) -> None:
         for rec in self.reader.take(limit=TAKE_LIMIT):
             t0 = time.perf_counter()
+            self._idle()
             self._put("telemetry", self.telemetry_of(rec))
             self.telemetry_sent += 1
             self.publish_us_max = max(self.publish_us_max, (time.perf_counter() - t0) * 1e6)
@@ -285,6 +314,7 @@ class MonitorPublisher:
                     pass
 
     def _send_status(self) -> None:
+        self._idle()
         self._put("status", self.status())
         self.status_sent += 1
 
@@ -322,7 +352,7 @@ class MonitorPublisher:
         """The status payload: from the newest tap record, the bridge's counters and the loop's
         statistics over the last ``STATUS_WINDOW`` cycles (no summary over the whole run here)."""
         b = self.bridge
-        rec = self.reader.latest()
+        rec = self.status_reader.latest()
         pairs = {}
         for p, name in enumerate(self.pair_names):
             master, robot = self.pair_devices[p]
@@ -362,6 +392,8 @@ class MonitorPublisher:
         idx = np.arange(i - n, i) % st.capacity          # the last n cycles of the ring
         late = st._lateness[idx] / 1e3
         step = st._total[idx] / 1e3
+        busy = np.percentile(np.maximum(late, 0.0) + step, 90) * 1e-6
+        self._busy_s = float(busy) if math.isfinite(busy) else self._busy_s
         out["window"] = int(n)
         out["lateness_us"] = {"median": _num(np.median(late)), "p99": _num(np.percentile(late, 99)),
                               "max": _num(late.max())}

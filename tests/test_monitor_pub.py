@@ -285,3 +285,62 @@ def test_monitoring_needs_a_session_and_a_one_segment_name():
                                             "monitoring.zenoh": {"listen": ["tcp/127.0.0.1:9"]}})
     with pytest.raises(W.ConfigError, match=r"monitoring\.telemetry_hz"):
         W.load(W.shipped("dvrk-priority"), {"monitoring.telemetry_hz": 0.0})
+
+
+class _Clock:
+    simulated = False
+
+    def __init__(self, t):
+        self.t = t
+
+    def now(self):
+        return self.t
+
+
+def test_each_piece_of_work_waits_for_the_loops_idle_part_of_the_period(monkeypatch):
+    """The publisher starts a piece of work only after the loop's usual step and not within
+    GUARD_S of its next deadline (the GIL is free then); it sleeps until that window otherwise."""
+    import bridge.monitor_pub as MP
+
+    res = run_workcell(_workcell(None, duration=0.05, zenoh={"listen": ["tcp/127.0.0.1:9"]}),
+                       monitor_session=lambda: _FakeSession())
+    clock = _Clock(10.0)
+    sched = type("S", (), {"t0": 10.0, "period_s": 0.001})()
+    runner = type("R", (), {"clock": clock, "scheduler": sched})()
+    pub = MonitorPublisher(res.bridge, runner, None, "x", None)
+    pub._busy_s = 0.0004
+    slept = []
+
+    def fake_sleep(dt):
+        slept.append(dt)
+        clock.t += dt
+    monkeypatch.setattr(MP.time, "sleep", fake_sleep)
+    clock.t = 10.0 + 5 * 0.001 + 0.0001          # 0.1 ms into a period: the loop is working
+    pub._idle()
+    assert slept == [pytest.approx(0.0003)]
+    slept.clear()
+    clock.t = 10.0 + 7 * 0.001 + 0.0009          # 0.1 ms before the next deadline: too close
+    pub._idle()
+    assert slept == [pytest.approx(0.0005)]
+    slept.clear()
+    clock.t = 10.0 + 9 * 0.001 + 0.0006          # in the window: no wait
+    pub._idle()
+    assert slept == []
+    pub._busy_s = 0.0009                          # no window worth waiting for: go at once
+    clock.t = 10.0 + 0.0001
+    pub._idle()
+    assert slept == []
+    pub.align_to_loop = False
+    clock.t = 10.0 + 0.0001
+    pub._idle()
+    assert slept == []
+
+
+def test_bench_loop_runs_with_and_without_telemetry_in_one_session():
+    from bridge import bench
+
+    out = bench.loop(seconds=0.5, telemetry=True, modes=("default",))
+    assert set(out) >= {"default", "default+telemetry"}
+    assert "p99_lateness_increase_us" in out["default+telemetry"]
+    assert out["default+telemetry"]["publisher"]["telemetry_sent"] > 0
+    assert out["default"]["cycles"] > 100 and "publisher" not in out["default"]
