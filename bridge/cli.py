@@ -242,6 +242,13 @@ def _run(args) -> int:
     from .runtime import SignalStop
     from .scenario_run import run_workcell, summary_table
 
+    if wc.monitoring.enabled:
+        from .monitor_pub import bridge_name
+
+        mz = wc.monitoring.zenoh or wc.zenoh
+        where = ", ".join([f"listening on {e}" for e in mz.listen] + [f"connecting to {e}" for e in mz.connect])
+        print(f"teleop-bridge: monitoring: {wc.monitoring.prefix}{bridge_name(wc)}/{{status,events,telemetry,config,"
+              f"alive}} over zenoh ({mz.mode}, {where})", file=sys.stderr)
     mode = "real clock" if wc.realtime else "simulated time"
     beta_txt = f" beta {wc.controller.beta}" if wc.controller.beta is not None else ""
     print(f"teleop-bridge: workcell {name}{beta_txt}, {mode}; outputs in {out_dir}/", file=sys.stderr)

@@ -101,6 +101,8 @@ class MonitorPublisher:
         self.align_to_loop = bool(align_to_loop)
         self._busy_s = 0.5 * bridge.dt      # where the loop's step usually ends in its period
         self.idle_waits = 0
+        self.pieces_us = np.zeros(1024)     # CPU time of the last pieces of work (each holds the GIL)
+        self._npieces = 0
         period = bridge.dt
         self.every = max(1, int(round(1.0 / (telemetry_hz * period))))
         self.telemetry_period_s = self.every * period     # loop time between two telemetry samples
@@ -221,7 +223,15 @@ class MonitorPublisher:
                 "records_missed": self.reader.missed, "status_sent": self.status_sent,
                 "events_sent": self.events_sent, "events_dropped": self.events_dropped,
                 "config_queries": self.queries_answered, "publish_us_max": round(self.publish_us_max, 1),
-                "idle_waits": self.idle_waits}
+                "idle_waits": self.idle_waits, "gil_piece_cpu_us": self._pieces_summary()}
+
+    def _pieces_summary(self) -> dict | None:
+        n = min(self._npieces, len(self.pieces_us))
+        if n == 0:
+            return None
+        x = self.pieces_us[:n]
+        return {"pieces": int(self._npieces), "median": round(float(np.median(x)), 1),
+                "p99": round(float(np.percentile(x, 99)), 1), "max": round(float(x.max()), 1)}
 
     def __enter__(self) -> "MonitorPublisher":
         return self
@@ -254,8 +264,15 @@ class MonitorPublisher:
 
     def _put(self, key: str, obj: dict) -> None:
         self._idle()
+        c0 = time.thread_time()
         text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
+        self._piece(c0)
         self._pubs[key].put(text)          # zenoh's put releases the GIL while it sends
+
+    def _piece(self, c0: float) -> None:
+        """Record the CPU time of a piece of work that held the GIL throughout (us)."""
+        self.pieces_us[self._npieces % len(self.pieces_us)] = (time.thread_time() - c0) * 1e6
+        self._npieces += 1
 
     def _idle(self) -> None:
         """Wait (GIL released) until the loop is in the idle part of its period (real clock)."""
@@ -287,7 +304,10 @@ class MonitorPublisher:
         for rec in self.reader.take(limit=TAKE_LIMIT):
             t0 = time.perf_counter()
             self._idle()
-            self._put("telemetry", self.telemetry_of(rec))
+            c0 = time.thread_time()
+            msg = self.telemetry_of(rec)
+            self._piece(c0)
+            self._put("telemetry", msg)
             self.telemetry_sent += 1
             self.publish_us_max = max(self.publish_us_max, (time.perf_counter() - t0) * 1e6)
         # a slow network: skip to the newest (what is left behind is counted by the reader as missed)
@@ -315,7 +335,10 @@ class MonitorPublisher:
 
     def _send_status(self) -> None:
         self._idle()
-        self._put("status", self.status())
+        c0 = time.thread_time()
+        msg = self.status()
+        self._piece(c0)
+        self._put("status", msg)
         self.status_sent += 1
 
     # ------------------------------------------------------------------ payloads

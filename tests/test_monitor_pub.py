@@ -100,6 +100,11 @@ def test_a_run_publishes_status_events_telemetry_config_and_a_liveliness_token()
             for r in z.get(keys["config"], timeout=2.0):
                 config = json.loads(r.ok.payload.to_bytes())
             time.sleep(0.05)
+        # a query with odd parameters and a binary payload is answered the same (never a crash)
+        odd = []
+        if th.is_alive():
+            odd = [json.loads(r.ok.payload.to_bytes()) for r in
+                   z.get(keys["config"] + "?x=;;;&&y", payload=b"\xff\x00", timeout=2.0) if r.ok is not None]
         th.join(120.0)
         assert not th.is_alive(), "the run did not end"
         col.stop()
@@ -108,6 +113,7 @@ def test_a_run_publishes_status_events_telemetry_config_and_a_liveliness_token()
         # the config queryable answers the effective workcell (the overrides included)
         assert config == json.loads(json.dumps(wc.model_dump(mode="json")))
         assert config["monitoring"]["enabled"] is True and config["duration_s"] == 3.0
+        assert odd in ([], [config])
         # liveliness: the token came, then went when the run ended
         samples = []
         t_end = time.monotonic() + 10.0

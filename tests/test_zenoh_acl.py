@@ -293,3 +293,19 @@ def test_sim_dvrk_refuses_a_zenoh_config_it_cannot_use(tmp_path):
                      "--duration", "1"]) == cli.EXIT_USAGE
     bad.write_text("{ mode: ")
     assert cli.main(["sim-dvrk", "--config", str(cfg), "--zenoh-config", str(bad), "--duration", "1"]) == cli.EXIT_USAGE
+
+
+def test_the_monitor_command_with_a_wrong_password_says_so_and_exits_2(tmp_path, capsys):
+    from bridge import cli
+
+    port = _free_port()
+    router = _router(tmp_path, port)
+    try:
+        bad = tmp_path / "monitor.json5"
+        bad.write_text((ZDIR / "monitor.json5").read_text().replace("CHANGE-ME-monitor", "wrong"))
+        rc = cli.main(["monitor", "--zenoh-config", str(bad), "--connect", f"tcp/127.0.0.1:{port}",
+                       "--duration", "1", "lab"])
+        assert rc == cli.EXIT_USAGE
+        assert "cannot open the zenoh session" in capsys.readouterr().err
+    finally:
+        router.close()
