@@ -126,7 +126,9 @@ def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False
     ``telemetry``: each mode runs without and with the remote-monitoring publisher
     (``bridge.monitor_pub``, 50 Hz telemetry, 4 Hz status, sent over loopback zenoh to a
     subscriber session in this process), ``rounds`` times, alternating which goes first; the
-    lateness figures pool the rounds, ``p99_lateness_increase_us`` is with minus without.
+    lateness figures pool the rounds, ``p99_lateness_increase_us`` is with minus without, and
+    ``woken_during_a_gil_piece`` counts the cycles whose deadline fell inside one of the
+    publisher's GIL-holding pieces of work (those wake-ups waited for it; load-independent).
     ``switch_interval``: ``sys.setswitchinterval`` for the bench (restored after); ``align``
     False: the publisher does not wait for the loop's idle window (``MonitorPublisher``)."""
     from .clock import RealClock
@@ -176,6 +178,13 @@ def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False
                     }
                     if pub is not None:
                         out[key]["publisher"] = pub.summary()
+                        smp = stats.samples()
+                        hit = _woken_during(smp["deadline"], pub.piece_log())
+                        lat = smp["lateness_ns"] / 1e3
+                        prev_hit = prev.get("woken_during_gil_piece", {"cycles": 0, "lateness_us": []})
+                        out[key]["woken_during_gil_piece"] = {
+                            "cycles": prev_hit["cycles"] + int(hit.sum()),
+                            "lateness_us": prev_hit["lateness_us"] + [round(float(x), 1) for x in lat[hit]]}
     finally:
         sys.setswitchinterval(old_interval)
         if sink is not None:
@@ -186,11 +195,37 @@ def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False
         o["overrun_pct"] = round(100.0 * o["overruns"] / max(1, o["cycles"]), 3)
         o["lateness_us"] = {"median": round(_pct(lat, 50), 1), "p99": round(_pct(lat, 99), 1),
                             "p99.9": round(_pct(lat, 99.9), 1), "max": round(float(lat.max()), 1)}
+    for key in pooled:
+        w = out[key].pop("woken_during_gil_piece", None)
+        if w is not None:
+            x = np.array(w["lateness_us"])
+            out[key]["woken_during_a_gil_piece"] = {
+                "cycles": w["cycles"], "pct": round(100.0 * w["cycles"] / max(1, out[key]["cycles"]), 3),
+                "lateness_us_median": round(float(np.median(x)), 1) if x.size else None,
+                "lateness_us_max": round(float(x.max()), 1) if x.size else None}
     for label in runs:
         if telemetry and label in out and label + "+telemetry" in out:
-            out[label + "+telemetry"]["p99_lateness_increase_us"] = round(
-                out[label + "+telemetry"]["lateness_us"]["p99"] - out[label]["lateness_us"]["p99"], 1)
+            on, off = out[label + "+telemetry"], out[label]
+            on["p99_lateness_increase_us"] = round(on["lateness_us"]["p99"] - off["lateness_us"]["p99"], 1)
+            # the rounds paired (each round ran both, back to back): the spread says what the load did
+            diffs = [a - b for a, b in zip(on["p99_lateness_us_by_round"], off["p99_lateness_us_by_round"])]
+            on["p99_increase_us_by_round"] = [round(d, 1) for d in diffs]
+            on["p99_increase_us_median_of_rounds"] = round(float(np.median(diffs)), 1)
     return out
+
+
+def _woken_during(deadlines: np.ndarray, windows: np.ndarray) -> np.ndarray:
+    """For each loop deadline (s), whether it fell inside one of the publisher's GIL-holding
+    pieces of work ``windows`` [(start, end)] (the loop then had to wait for the piece's end)."""
+    if windows.size == 0:
+        return np.zeros(deadlines.shape, dtype=bool)
+    order = np.argsort(windows[:, 0])
+    starts, ends = windows[order, 0], windows[order, 1]
+    j = np.searchsorted(starts, deadlines, side="right") - 1
+    ok = j >= 0
+    hit = np.zeros(deadlines.shape, dtype=bool)
+    hit[ok] = deadlines[ok] <= ends[j[ok]]
+    return hit
 
 
 class _TelemetrySink:

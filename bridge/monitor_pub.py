@@ -101,7 +101,8 @@ class MonitorPublisher:
         self.align_to_loop = bool(align_to_loop)
         self._busy_s = 0.5 * bridge.dt      # where the loop's step usually ends in its period
         self.idle_waits = 0
-        self.pieces_us = np.zeros(1024)     # CPU time of the last pieces of work (each holds the GIL)
+        self.pieces_us = np.zeros(4096)     # CPU time of the last pieces of work (each holds the GIL)
+        self.piece_windows = np.zeros((4096, 2))
         self._npieces = 0
         period = bridge.dt
         self.every = max(1, int(round(1.0 / (telemetry_hz * period))))
@@ -263,16 +264,34 @@ class MonitorPublisher:
             self._close_session()
 
     def _put(self, key: str, obj: dict) -> None:
-        self._idle()
-        c0 = time.thread_time()
+        c0, w0 = self._start_piece()
         text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
-        self._piece(c0)
+        self._piece(c0, w0)
         self._pubs[key].put(text)          # zenoh's put releases the GIL while it sends
 
-    def _piece(self, c0: float) -> None:
-        """Record the CPU time of a piece of work that held the GIL throughout (us)."""
-        self.pieces_us[self._npieces % len(self.pieces_us)] = (time.thread_time() - c0) * 1e6
+    def _piece(self, c0: float, w0: float) -> None:
+        """Record a piece of work that held the GIL throughout: its CPU time (us) and, on the
+        loop's clock, when it ran (``w0`` to now; the bench matches them with the loop's wake-ups)."""
+        i = self._npieces % len(self.pieces_us)
+        self.pieces_us[i] = (time.thread_time() - c0) * 1e6
+        self.piece_windows[i] = (w0, self._now())
         self._npieces += 1
+
+    def _now(self) -> float:
+        return self.runner.clock.now() if self.runner is not None else time.monotonic()
+
+    def _start_piece(self) -> tuple[float, float]:
+        """Wait for the loop's idle window; then the CPU and clock times the piece starts at."""
+        self._idle()
+        return time.thread_time(), self._now()
+
+    def piece_log(self) -> np.ndarray:
+        """(start, end) on the loop's clock of the last pieces of work, oldest first."""
+        n, cap = self._npieces, len(self.piece_windows)
+        if n <= cap:
+            return self.piece_windows[:n].copy()
+        i = n % cap
+        return np.concatenate((self.piece_windows[i:], self.piece_windows[:i]))
 
     def _idle(self) -> None:
         """Wait (GIL released) until the loop is in the idle part of its period (real clock)."""
@@ -303,10 +322,9 @@ class MonitorPublisher:
     def _send_telemetry(self) -> None:
         for rec in self.reader.take(limit=TAKE_LIMIT):
             t0 = time.perf_counter()
-            self._idle()
-            c0 = time.thread_time()
+            c0, w0 = self._start_piece()
             msg = self.telemetry_of(rec)
-            self._piece(c0)
+            self._piece(c0, w0)
             self._put("telemetry", msg)
             self.telemetry_sent += 1
             self.publish_us_max = max(self.publish_us_max, (time.perf_counter() - t0) * 1e6)
@@ -334,10 +352,12 @@ class MonitorPublisher:
                     pass
 
     def _send_status(self) -> None:
-        self._idle()
-        c0 = time.thread_time()
-        msg = self.status()
-        self._piece(c0)
+        c0, w0 = self._start_piece()
+        loop = self.loop_stats()          # a piece of its own: the percentiles are most of the work
+        self._piece(c0, w0)
+        c0, w0 = self._start_piece()
+        msg = self.status(loop)
+        self._piece(c0, w0)
         self._put("status", msg)
         self.status_sent += 1
 
@@ -371,7 +391,7 @@ class MonitorPublisher:
                 "qp": {"ok": bool(rec.qp_ok), "status": rec.qp_status, "solver": rec.qp_solver,
                        "step_us": _num(rec.qp_step_us), "iterations": int(rec.qp_iterations)}}
 
-    def status(self) -> dict:
+    def status(self, loop: dict | None = None) -> dict:
         """The status payload: from the newest tap record, the bridge's counters and the loop's
         statistics over the last ``STATUS_WINDOW`` cycles (no summary over the whole run here)."""
         b = self.bridge
@@ -394,7 +414,8 @@ class MonitorPublisher:
             "ok": bool(rec.qp_ok), "status": rec.qp_status, "solver": rec.qp_solver,
             "step_us": _num(rec.qp_step_us), "iterations": int(rec.qp_iterations)}
         return {"schema": SCHEMA_VERSION, "bridge": self.name, "t": _num(b.now), "cycle": int(b.cycle),
-                "state": b.state.name, "fault": b.fault_reason, "pairs": pairs, "loop": self.loop_stats(),
+                "state": b.state.name, "fault": b.fault_reason, "pairs": pairs,
+                "loop": self.loop_stats() if loop is None else loop,
                 "qp": qp, "qp_failures_total": int(b.qp_failures_total), "devices": devices,
                 "recent_events": list(self.recent),
                 "publisher": {"telemetry_hz": 1.0 / self.telemetry_period_s, "telemetry_sent": self.telemetry_sent,
