@@ -54,7 +54,7 @@ def gil(seconds: float = 3.0, switch_interval: float | None = None) -> dict:
 
     from .bench import _mock_infant_bridge
     from .clock import RealClock
-    from .monitor_pub import MonitorPublisher
+    from .monitor_pub import MonitorPublisher, encode
 
     old = sys.getswitchinterval()
     if switch_interval is not None:
@@ -77,7 +77,8 @@ def gil(seconds: float = 3.0, switch_interval: float | None = None) -> dict:
     zpub = z.declare_publisher("teleop_bridge/bench/telemetry")
     rec = bridge.record
     msg = pub.telemetry_of(rec)
-    text = json.dumps(msg, allow_nan=False, separators=(",", ":"))
+    text = encode(msg)
+    as_lists = json.loads(text)
     time.sleep(0.5)   # the subscriber's declaration reaches the publisher session
 
     def busy():
@@ -88,7 +89,8 @@ def gil(seconds: float = 3.0, switch_interval: float | None = None) -> dict:
     ops = {
         "idle (no worker)": None,
         "python bytecode (a loop of additions)": busy,
-        "json.dumps(telemetry payload)": lambda: json.dumps(msg, allow_nan=False, separators=(",", ":")),
+        "json.dumps(telemetry payload as lists)": lambda: json.dumps(as_lists, separators=(",", ":")),
+        "orjson encode(telemetry payload) (the publisher's)": lambda: encode(msg),
         "telemetry_of(record) (FK on cloned kinematics + dict)": lambda: pub.telemetry_of(rec),
         "zenoh publisher.put(telemetry JSON)": lambda: zpub.put(text),
         "time.sleep(0) (releases the GIL)": lambda: time.sleep(0),

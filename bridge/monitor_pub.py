@@ -33,11 +33,12 @@ import time
 from typing import Callable
 
 import numpy as np
+import orjson
 
 from .events import Code, Level
 from .pair import TeleopState
 
-__all__ = ["MonitorPublisher", "start_monitoring", "keys_for", "SCHEMA_VERSION", "STATUS_WINDOW"]
+__all__ = ["MonitorPublisher", "start_monitoring", "keys_for", "encode", "SCHEMA_VERSION", "STATUS_WINDOW"]
 
 SCHEMA_VERSION = 1
 STATUS_WINDOW = 1000      # cycles the status's loop statistics are taken over (1 s at 1 kHz)
@@ -54,17 +55,26 @@ def keys_for(prefix: str, name: str) -> dict[str, str]:
     return {k: base + k for k in ("status", "events", "telemetry", "config", "alive")}
 
 
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+
+
+def encode(obj) -> bytes:
+    """A payload as JSON bytes: orjson (about 5 us for a telemetry sample, against 40-70 us for
+    ``json.dumps`` of the same as lists; both hold the GIL throughout), numpy arrays as arrays,
+    nan and inf as ``null`` (JSON has no NaN)."""
+    return orjson.dumps(obj, option=_ORJSON_OPTIONS)
+
+
 def _num(x: float):
-    """A JSON number, or None for nan/inf (JSON has no NaN)."""
+    """A JSON number, or None for nan/inf."""
     x = float(x)
     return x if math.isfinite(x) else None
 
 
 def _vec(a: np.ndarray):
-    """A list of JSON numbers; None when no element is finite (e.g. no reading yet)."""
-    vals = a.tolist()
-    out = [v if math.isfinite(v) else None for v in vals]
-    return None if all(v is None for v in out) else out
+    """The array itself (encoded as a list, its non-finite elements as null); None when no
+    element is finite (e.g. no reading yet). The caller encodes before the array changes."""
+    return a if np.isfinite(a).any() else None
 
 
 def _state_name(v: int) -> str:
@@ -95,11 +105,11 @@ class MonitorPublisher:
         self.section = zenoh_section
         self.base_dir = base_dir
         self._open_session = open_session
-        # Each piece of work (a payload built, a payload encoded and sent) starts in the loop's
-        # idle part of its period, after its step and not within GUARD_S of its next deadline:
+        # Each piece of work (a payload built, a payload encoded) starts in the loop's idle part
+        # of its period, after its usual (median) step and not within GUARD_S of its next deadline:
         # the GIL is then free, and a piece that holds it (FK, json.dumps) rarely delays a wake-up.
         self.align_to_loop = bool(align_to_loop)
-        self._busy_s = 0.5 * bridge.dt      # where the loop's step usually ends in its period
+        self._busy_s = 0.5 * bridge.dt      # where the loop's step usually ends in its period (median)
         self.idle_waits = 0
         self.pieces_us = np.zeros(4096)     # CPU time of the last pieces of work (each holds the GIL)
         self.piece_windows = np.zeros((4096, 2))
@@ -265,7 +275,7 @@ class MonitorPublisher:
 
     def _put(self, key: str, obj: dict) -> None:
         c0, w0 = self._start_piece()
-        text = json.dumps(obj, allow_nan=False, separators=(",", ":"))
+        text = encode(obj)
         self._piece(c0, w0)
         self._pubs[key].put(text)          # zenoh's put releases the GIL while it sends
 
@@ -436,7 +446,7 @@ class MonitorPublisher:
         idx = np.arange(i - n, i) % st.capacity          # the last n cycles of the ring
         late = st._lateness[idx] / 1e3
         step = st._total[idx] / 1e3
-        busy = np.percentile(np.maximum(late, 0.0) + step, 90) * 1e-6
+        busy = np.median(np.maximum(late, 0.0) + step) * 1e-6
         self._busy_s = float(busy) if math.isfinite(busy) else self._busy_s
         out["window"] = int(n)
         out["lateness_us"] = {"median": _num(np.median(late)), "p99": _num(np.percentile(late, 99)),

@@ -262,6 +262,8 @@ def test_a_real_session_that_cannot_connect_is_an_event_not_a_crash():
 
 
 def test_non_finite_values_become_null_and_the_payload_is_strict_json():
+    import bridge.monitor_pub as MP
+
     res = run_workcell(_workcell(None, duration=0.2, zenoh={"listen": ["tcp/127.0.0.1:9"]}),
                        monitor_session=lambda: _FakeSession())
     b = res.bridge
@@ -273,14 +275,16 @@ def test_non_finite_values_become_null_and_the_payload_is_strict_json():
     rec.dist[:] = np.nan
     rec.force[0] = [np.nan, 1.0, 2.0]
     msg = pub.telemetry_of(rec)
-    text = json.dumps(msg, allow_nan=False)       # raises on NaN/inf
-    back = json.loads(text)
+    back = json.loads(MP.encode(msg), parse_constant=_no_constant)    # strict: NaN/Infinity fail
     left = back["robots"][b.kins[0].name]
     assert left["t_meas"] is None and left["q_meas"] is None
     assert left["t_d"][1] is None and left["t_d"][0] is not None
     assert all(c["d"] is None and c["margin"] is None for c in back["constraints"])
-    assert back["pairs"][b.pairs[0].name]["force_N"][0] is None
+    assert back["pairs"][b.pairs[0].name]["force_N"] == [None, 1.0, 2.0]
     assert back["pairs"][b.pairs[0].name]["force_norm_N"] is None
+    # and the status of the same record
+    pub.status_reader.record.copy_from(rec)
+    json.loads(MP.encode(pub.status()), parse_constant=_no_constant)
 
 
 def test_monitoring_needs_a_session_and_a_one_segment_name():
