@@ -34,6 +34,9 @@ from typing import Callable
 
 import numpy as np
 import orjson
+import pinocchio as pin
+
+from controllers.quaternion import from_rotation
 
 from .events import Code, Level
 from .pair import TeleopState
@@ -69,12 +72,6 @@ def _num(x: float):
     """A JSON number, or None for nan/inf."""
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def _vec(a: np.ndarray):
-    """The array itself (encoded as a list, its non-finite elements as null); None when no
-    element is finite (e.g. no reading yet). The caller encodes before the array changes."""
-    return a if np.isfinite(a).any() else None
 
 
 def _state_name(v: int) -> str:
@@ -133,6 +130,12 @@ class MonitorPublisher:
         self.pair_devices = [(pr.master.name, bridge.kins[pr.robot].name) for pr in bridge.pairs]
         self.recent: collections.deque = collections.deque(maxlen=RECENT_EVENTS)   # for late-joining monitors
         self.rows = self._constraint_rows(bridge.qp)
+        kept = [j for j, r in enumerate(self.rows) if r[3]]      # the reported rows
+        self._row_idx = np.array(kept, dtype=int)
+        self._row_info = [self.rows[j][:3] for j in kept]
+        self._row_d_safe = np.array([self.rows[j][2] for j in kept])
+        # margin >= 0 while a constraint holds: d - d_safe (restricted zone), d_safe - d (safe zone)
+        self._row_sign = np.array([1.0 if self.rows[j][1] == "restricted" else -1.0 for j in kept])
         self.config_json = self._config_json(workcell)
         self.devices = [("slave", d) for d in bridge.slaves] + [("master", pr.master) for pr in bridge.pairs]
         # counters (read by tests and the status)
@@ -373,33 +376,39 @@ class MonitorPublisher:
 
     # ------------------------------------------------------------------ payloads
     def telemetry_of(self, rec) -> dict:
-        """The telemetry payload of one cycle record (measured poses on the cloned kinematics)."""
+        """The telemetry payload of one cycle record (measured poses on the cloned kinematics).
+        Arrays are views of ``rec`` (this thread's copy) and are encoded before it changes."""
         robots = {}
         for i, (k, s) in enumerate(zip(self.kins, self.cols)):
             q = rec.q_meas[s]
             t_meas = r_meas = None
             if np.isfinite(q).all():
-                k.update(q)
-                t_meas, r_meas = _vec(k.t), _vec(k.r)
-            robots[self.robot_names[i]] = {"t_d": _vec(rec.t_d[i]), "r_d": _vec(rec.r_d[i]),
-                                           "t_meas": t_meas, "r_meas": r_meas,
-                                           "q_cmd": _vec(rec.q_cmd[s]), "q_meas": _vec(q)}
+                t_meas, r_meas = self._tip_pose(k, q)
+            robots[self.robot_names[i]] = {"t_d": rec.t_d[i], "r_d": rec.r_d[i], "t_meas": t_meas, "r_meas": r_meas,
+                                           "q_cmd": rec.q_cmd[s], "q_meas": q}
+        norms = np.sqrt(np.einsum("ij,ij->i", rec.force, rec.force)).tolist()
         pairs = {}
         for p, name in enumerate(self.pair_names):
-            f = rec.force[p]
-            pairs[name] = {"state": _state_name(rec.state[p]), "force_N": _vec(f),
-                           "force_norm_N": _num(math.sqrt(float(f @ f))), "master_pos": _vec(rec.master_pos[p])}
-        constraints = []
-        for j, (name, zone, d_safe, reported) in enumerate(self.rows):
-            if not reported:
-                continue
-            d = float(rec.dist[j]) if j < rec.dist.size else math.nan
-            margin = d - d_safe if zone == "restricted" else d_safe - d
-            constraints.append({"name": name, "zone": zone, "d": _num(d), "d_safe": d_safe, "margin": _num(margin)})
-        return {"schema": SCHEMA_VERSION, "bridge": self.name, "t": _num(rec.t), "cycle": int(rec.cycle),
+            pairs[name] = {"state": _state_name(rec.state[p]), "force_N": rec.force[p], "force_norm_N": norms[p],
+                           "master_pos": rec.master_pos[p]}
+        idx = self._row_idx
+        d = rec.dist[idx] if rec.dist.size else np.full(len(idx), np.nan)
+        margin = (self._row_sign * (d - self._row_d_safe)).tolist()
+        d = d.tolist()
+        constraints = [{"name": name, "zone": zone, "d": d[j], "d_safe": d_safe, "margin": margin[j]}
+                       for j, (name, zone, d_safe) in enumerate(self._row_info)]
+        return {"schema": SCHEMA_VERSION, "bridge": self.name, "t": rec.t, "cycle": int(rec.cycle),
                 "robots": robots, "pairs": pairs, "constraints": constraints,
                 "qp": {"ok": bool(rec.qp_ok), "status": rec.qp_status, "solver": rec.qp_solver,
-                       "step_us": _num(rec.qp_step_us), "iterations": int(rec.qp_iterations)}}
+                       "step_us": rec.qp_step_us, "iterations": int(rec.qp_iterations)}}
+
+    @staticmethod
+    def _tip_pose(k, q: np.ndarray):
+        """Tip translation and quaternion (w, x, y, z) of clone ``k`` at ``q``: forward kinematics
+        and the tip frame only (no Jacobians), in the clone's own pinocchio Data."""
+        pin.forwardKinematics(k.model, k.data, q)
+        M = pin.updateFramePlacement(k.model, k.data, k.tip_id)
+        return M.translation.copy(), from_rotation(M.rotation)
 
     def status(self, loop: dict | None = None) -> dict:
         """The status payload: from the newest tap record, the bridge's counters and the loop's
@@ -415,7 +424,7 @@ class MonitorPublisher:
             else:
                 f = rec.force[p]
                 pairs[name] = {"master": master, "robot": robot, "state": _state_name(rec.state[p]),
-                               "force_N": _vec(f), "force_norm_N": _num(math.sqrt(float(f @ f)))}
+                               "force_N": f, "force_norm_N": _num(math.sqrt(float(f @ f)))}
         devices = []
         for kind, d in self.devices:
             st = d.status
@@ -446,13 +455,14 @@ class MonitorPublisher:
         idx = np.arange(i - n, i) % st.capacity          # the last n cycles of the ring
         late = st._lateness[idx] / 1e3
         step = st._total[idx] / 1e3
+        out["window"] = int(n)
+        # one partition per array: median, p99 and max together
+        lq = np.percentile(late, (50.0, 99.0, 100.0)).tolist()
+        sq = np.percentile(step, (50.0, 99.0, 100.0)).tolist()
+        out["lateness_us"] = {"median": lq[0], "p99": lq[1], "max": lq[2]}
+        out["step_us"] = {"median": sq[0], "p99": sq[1], "max": sq[2]}
         busy = np.median(np.maximum(late, 0.0) + step) * 1e-6
         self._busy_s = float(busy) if math.isfinite(busy) else self._busy_s
-        out["window"] = int(n)
-        out["lateness_us"] = {"median": _num(np.median(late)), "p99": _num(np.percentile(late, 99)),
-                              "max": _num(late.max())}
-        out["step_us"] = {"median": _num(np.median(step)), "p99": _num(np.percentile(step, 99)),
-                          "max": _num(step.max())}
         return out
 
     @staticmethod

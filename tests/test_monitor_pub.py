@@ -277,7 +277,7 @@ def test_non_finite_values_become_null_and_the_payload_is_strict_json():
     msg = pub.telemetry_of(rec)
     back = json.loads(MP.encode(msg), parse_constant=_no_constant)    # strict: NaN/Infinity fail
     left = back["robots"][b.kins[0].name]
-    assert left["t_meas"] is None and left["q_meas"] is None
+    assert left["t_meas"] is None and left["r_meas"] is None and left["q_meas"] == [None] * len(left["q_meas"])
     assert left["t_d"][1] is None and left["t_d"][0] is not None
     assert all(c["d"] is None and c["margin"] is None for c in back["constraints"])
     assert back["pairs"][b.pairs[0].name]["force_N"] == [None, 1.0, 2.0]
