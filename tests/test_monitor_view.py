@@ -6,6 +6,7 @@ import fcntl
 import os
 import pathlib
 import pty
+import re
 import signal
 import struct
 import subprocess
@@ -124,7 +125,8 @@ def test_the_monitor_shows_a_running_bridge_then_gone_and_ctrl_c_exits_0(tmp_pat
         assert "█" in board or "░" in board
         assert "lateness median" in screen and "p99" in screen
         assert "GONE" not in screen and "NOT FOUND" not in screen
-        assert "events:" in screen and "following" in screen
+        # recent events, one a line (which ones depends on when the screen was read)
+        assert "events:" in screen and re.search(r"t=\d+\.\d{3} (info|warning|fault) ", screen), screen
         assert run.wait(120) == 0, (tmp_path / "run.txt").read_text()
         screen = mon.wait_screen(lambda t: "GONE since" in t, 30.0, "GONE after the run ended")
         assert "liveliness token withdrawn" in screen
