@@ -150,3 +150,60 @@ def test_a_bridge_that_is_not_there_is_not_found_and_ctrl_c_exits_0(tmp_path):
         assert mon.proc.wait(30) == 0
     finally:
         mon.close()
+
+
+def test_the_view_ignores_payloads_that_are_not_json_objects_and_tracks_liveliness():
+    """In process: what the monitor makes of garbage, of a status and of a token that comes and goes."""
+    import json as _json
+
+    import zenoh
+
+    from bridge.monitor_view import Monitor, render
+
+    port = _free_port()
+
+    def session(listen=None, connect=None):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"peer"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("listen/endpoints", _json.dumps(listen or []))
+        c.insert_json5("connect/endpoints", _json.dumps(connect or []))
+        return zenoh.open(c)
+    bridge = session(listen=[f"tcp/127.0.0.1:{port}"])
+    watcher = session(connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        mon = Monitor(watcher, ["lab"], find_timeout_s=0.5)
+        token = bridge.liveliness().declare_token("teleop_bridge/lab/alive")
+        pub = bridge.declare_publisher("teleop_bridge/lab/status")
+
+        def until(pred, what, timeout=20.0):
+            t_end = time.monotonic() + timeout
+            while not pred():
+                if time.monotonic() > t_end:
+                    pytest.fail(f"timed out waiting for {what}")
+                pub.put(payload[0])
+                mon.poll()
+                time.sleep(0.05)
+        payload = [b"\xff not json"]
+        until(lambda: mon.bad_payloads > 0, "a bad payload counted")
+        payload = [b"[1, 2]"]
+        n = mon.bad_payloads
+        until(lambda: mon.bad_payloads > n, "a JSON array counted as bad")
+        payload = [_json.dumps({"state": "FOLLOWING", "pairs": {"p": {"state": "FOLLOWING", "force_norm_N": None}},
+                                "loop": {"lateness_us": {"median": 1.0, "p99": None, "max": 2.0}},
+                                "recent_events": [{"t": 1.0, "cycle": 3, "level": "info", "source": "bridge",
+                                                   "code": "enabling", "message": "hello"}, "junk"]}).encode()]
+        until(lambda: mon.views["lab"].status is not None and mon.label(mon.views["lab"]) == "ALIVE", "the status")
+        assert [e["message"] for e in mon.views["lab"].events] == ["hello"]   # once, though sent many times
+        from rich.console import Console
+
+        con = Console(width=120, record=True, file=open(os.devnull, "w"))
+        con.print(render(mon, "here"))
+        text = con.export_text()
+        assert "lab  FOLLOWING" in text and "hello" in text and "payloads were not JSON objects" in text
+        token.undeclare()
+        until(lambda: mon.label(mon.views["lab"]) == "GONE", "GONE")
+        mon.close()
+    finally:
+        watcher.close()
+        bridge.close()

@@ -309,3 +309,74 @@ def test_the_monitor_command_with_a_wrong_password_says_so_and_exits_2(tmp_path,
         assert "cannot open the zenoh session" in capsys.readouterr().err
     finally:
         router.close()
+
+
+def _certs(d: pathlib.Path, ca: str, names) -> None:
+    """A CA ``ca`` and a certificate signed by it per name (CN = name; the router's also for
+    127.0.0.1), with the openssl command line."""
+    import subprocess
+
+    def run(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(d / f"{ca}.key"), "-out", str(d / f"{ca}.pem"),
+        "-days", "2", "-subj", f"/CN={ca}")
+    for n in names:
+        ext = d / f"{n}.ext"
+        ext.write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(d / f"{n}.key"), "-out", str(d / f"{n}.csr"),
+            "-subj", f"/CN={n}")
+        run("x509", "-req", "-in", str(d / f"{n}.csr"), "-CA", str(d / f"{ca}.pem"), "-CAkey", str(d / f"{ca}.key"),
+            "-CAcreateserial", "-out", str(d / f"{n}.pem"), "-days", "2", "-extfile", str(ext))
+
+
+def test_the_mutual_tls_variant_names_subjects_by_certificate(tmp_path):
+    """README's mutual-TLS variant: the router's rules with the subjects named by certificate
+    common name, no passwords; a monitor's put on PSM1/servo_jp does not arrive, the bridge's
+    does; a client whose certificate another CA signed is refused."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl command to make the test certificates")
+    _certs(tmp_path, "lab-ca", ["router", "bridge", "dvrk", "monitor"])
+    _certs(tmp_path, "other-ca", ["intruder"])
+    port = _free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    cfg = zenoh.Config.from_file(str(ZDIR / "router.json5"))
+    acl = json.loads(cfg.get_json("access_control"))
+    for s in acl["subjects"]:
+        s["cert_common_names"] = s.pop("usernames")
+    cfg.insert_json5("access_control", json.dumps(acl))
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": None, "password": None, "dictionary_file": None}))
+    cfg.insert_json5("listen/endpoints", json.dumps([ep]))
+    cfg.insert_json5("transport/link/tls", json.dumps({
+        "root_ca_certificate": str(tmp_path / "lab-ca.pem"), "listen_private_key": str(tmp_path / "router.key"),
+        "listen_certificate": str(tmp_path / "router.pem"), "enable_mtls": True}))
+    router = zenoh.open(cfg)
+    opened = []
+
+    def client(name, ca="lab-ca"):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("connect/endpoints", json.dumps([ep]))
+        c.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": str(tmp_path / "lab-ca.pem"), "connect_private_key": str(tmp_path / f"{name}.key"),
+            "connect_certificate": str(tmp_path / f"{name}.pem"), "enable_mtls": True}))
+        z = zenoh.open(c)
+        opened.append(z)
+        return z
+    try:
+        bridge, dvrk, monitor = client("bridge"), client("dvrk"), client("monitor")
+        sub = _Sub(dvrk, "PSM1/servo_jp")
+        _put_until_seen(bridge, "PSM1/servo_jp", sub, "bridge-servo")
+        for _ in range(20):
+            monitor.put("PSM1/servo_jp", "monitor-servo")
+        _put_until_seen(bridge, "PSM1/servo_jp", sub, "marker")
+        time.sleep(SETTLE_S)
+        assert set(sub.payloads()) == {"bridge-servo", "marker"}
+        with pytest.raises(Exception):
+            client("intruder")
+    finally:
+        for z in opened:
+            z.close()
+        router.close()
