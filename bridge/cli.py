@@ -248,7 +248,7 @@ def _run(args) -> int:
         mz = wc.monitoring.zenoh or wc.zenoh
         where = ", ".join([f"listening on {e}" for e in mz.listen] + [f"connecting to {e}" for e in mz.connect])
         print(f"teleop-bridge: monitoring: {wc.monitoring.prefix}{bridge_name(wc)}/{{status,events,telemetry,config,"
-              f"alive}} over zenoh ({mz.mode}, {where})", file=sys.stderr)
+              f"alive}} over zenoh ({mz.mode or ('per ' + mz.config_file if mz.config_file else 'peer')}, {where})", file=sys.stderr)
     mode = "real clock" if wc.realtime else "simulated time"
     beta_txt = f" beta {wc.controller.beta}" if wc.controller.beta is not None else ""
     print(f"teleop-bridge: workcell {name}{beta_txt}, {mode}; outputs in {out_dir}/", file=sys.stderr)

@@ -156,8 +156,8 @@ def test_the_monitor_still_gets_a_bridges_telemetry_status_events_and_config(lab
     alive = m.liveliness().declare_subscriber("teleop_bridge/*/alive", zenoh.handlers.FifoChannel(100))
     wc = W.load(W.shipped("dvrk-priority"), {
         "duration_s": 3.0, "name": "lab", "monitoring.enabled": True,
-        "monitoring.zenoh": {"config_file": str(ZDIR / "bridge.json5"), "mode": "client",
-                             "connect": [f"tcp/127.0.0.1:{port}"]}})
+        # the file's client mode holds (no mode in the table)
+        "monitoring.zenoh": {"config_file": str(ZDIR / "bridge.json5"), "connect": [f"tcp/127.0.0.1:{port}"]}})
     out = {}
     th = threading.Thread(target=lambda: out.update(res=run_workcell(wc)), daemon=True)
     th.start()

@@ -18,7 +18,8 @@ _SESSIONS: dict[str, "SharedSession"] = {}
 
 
 def zenoh_config(section: ZenohSection, base_dir: pathlib.Path | None = None):
-    """A ``zenoh.Config`` from the section (its config file first, then the section's keys)."""
+    """A ``zenoh.Config`` from the section (its config file first, then the section's keys; the
+    mode is the section's, else the file's, else peer)."""
     import zenoh
 
     if section.config_file:
@@ -28,7 +29,9 @@ def zenoh_config(section: ZenohSection, base_dir: pathlib.Path | None = None):
         cfg = zenoh.Config.from_file(str(path))
     else:
         cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(section.mode))
+    mode = section.mode or (None if section.config_file else "peer")
+    if mode is not None:
+        cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(section.multicast_scouting))
     if section.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(section.connect))

@@ -37,9 +37,11 @@ class ZenohSection(Strict):
     """The bridge process's one zenoh session (``[zenoh]``). Multicast scouting is off unless
     asked for: give ``connect`` (a router, or the dVRK PC's zenoh-bridge-ros2dds) and/or
     ``listen`` endpoints, e.g. ``tcp/192.168.1.10:7447``. ``config_file``: a zenoh JSON5 file
-    (TLS, user/password, access control) applied first; the keys here override it."""
+    (TLS, user/password, access control) applied first; the keys given here override it (``mode``
+    only when given: without it the file's mode holds, e.g. a client of the lab router)."""
 
-    mode: Literal["peer", "client"] = "peer"
+    mode: Literal["peer", "client"] | None = Field(None, description=(
+        "default: the config_file's mode, else peer"))
     connect: Annotated[list[Endpoint], Field(max_length=16)] = []
     listen: Annotated[list[Endpoint], Field(max_length=16)] = []
     config_file: str | None = None
