@@ -354,3 +354,20 @@ def test_bench_loop_runs_with_and_without_telemetry_in_one_session():
     assert "p99_lateness_increase_us" in out["default+telemetry"]
     assert out["default+telemetry"]["publisher"]["telemetry_sent"] > 0
     assert out["default"]["cycles"] > 100 and "publisher" not in out["default"]
+
+
+def test_the_publisher_thread_exists_before_the_real_time_settings_are_applied(monkeypatch):
+    """A thread inherits its creator's scheduling policy and CPU: the publisher must be started
+    before ``Runner.run`` applies the loop's real-time settings."""
+    import bridge.runtime as RT
+
+    seen = []
+    real_apply = RT.apply_realtime
+
+    def spy(settings, log):
+        seen.append({t.name for t in threading.enumerate()})
+        return real_apply(settings, log)
+    monkeypatch.setattr(RT, "apply_realtime", spy)
+    run_workcell(_workcell(None, duration=0.2, zenoh={"listen": ["tcp/127.0.0.1:9"]}),
+                 monitor_session=lambda: _FakeSession())
+    assert seen and "monitor publisher" in seen[0]
