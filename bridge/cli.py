@@ -7,8 +7,10 @@
   teleop-bridge operator enable|disable --name NAME --as OPERATOR [--connect ENDPOINT]
                       [--zenoh-config FILE] [--reason TEXT]   (ask a serving bridge, over zenoh)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
-  teleop-bridge bench controller|loop|soak|zenoh|can [--driver mock|crtk_zenoh|can402]
-  teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
+  teleop-bridge monitor [--connect ENDPOINT] [--zenoh-config FILE] [NAME...]   (live view; Ctrl-C quits)
+  teleop-bridge bench controller|loop|soak|zenoh|can|gil [--driver mock|crtk_zenoh|can402]
+                      [loop: --telemetry --rounds N --switch-interval S]
+  teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--zenoh-config FILE] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
   teleop-bridge sim-can --config FILE [--bandwidth-hz HZ] [--duration S] [--inject SPEC ...]
                         [--stats FILE.json]   (simulated CAN drives over python-can-remote)
@@ -259,6 +261,13 @@ def _run(args) -> int:
     from .runtime import SignalStop
     from .scenario_run import run_workcell, summary_table
 
+    if wc.monitoring.enabled:
+        from .monitor_pub import bridge_name
+
+        mz = wc.monitoring.zenoh or wc.zenoh
+        where = ", ".join([f"listening on {e}" for e in mz.listen] + [f"connecting to {e}" for e in mz.connect])
+        print(f"teleop-bridge: monitoring: {wc.monitoring.prefix}{bridge_name(wc)}/{{status,events,telemetry,config,"
+              f"alive}} over zenoh ({mz.mode or ('per ' + mz.config_file if mz.config_file else 'peer')}, {where})", file=sys.stderr)
     mode = "real clock" if wc.realtime else "simulated time"
     beta_txt = f" beta {wc.controller.beta}" if wc.controller.beta is not None else ""
     print(f"teleop-bridge: workcell {name}{beta_txt}, {mode}; outputs in {out_dir}/", file=sys.stderr)
@@ -469,8 +478,16 @@ def _sim_dvrk(args) -> int:
         except ValueError as exc:
             print(f"teleop-bridge: --inject {inj.text}: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    if args.zenoh_config:
+        from sim_backends.fake_dvrk import own_zenoh_config
+
+        try:
+            own_zenoh_config(args.zenoh_config, wc.zenoh, args.listen)
+        except ValueError as exc:
+            print(f"teleop-bridge: --zenoh-config: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     try:
-        fake.open(args.listen)
+        fake.open(args.listen, config_file=args.zenoh_config)
     except ValueError as exc:        # no endpoint to serve on
         print(f"teleop-bridge: configuration error: {args.config}: zenoh: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -571,6 +588,45 @@ def _stdin_lines(handle):
     return th
 
 
+def _monitor(args) -> int:
+    from .monitor_view import main as monitor_main
+
+    if args.zenoh_config:
+        import pathlib as _p
+
+        if not _p.Path(args.zenoh_config).is_file():
+            print(f"teleop-bridge: --zenoh-config: {args.zenoh_config}: no such file", file=sys.stderr)
+            return EXIT_USAGE
+    connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+    try:
+        return monitor_main(connect, args.names, config_file=args.zenoh_config, prefix=args.prefix,
+                            find_timeout_s=args.find_timeout, duration_s=args.duration)
+    except KeyboardInterrupt:
+        return EXIT_OK
+    except Exception as exc:   # zenoh.ZError: the session cannot be opened (a bad file, refused credentials)
+        print(f"teleop-bridge: monitor: cannot open the zenoh session on {', '.join(connect) or args.zenoh_config}: "
+              f"{exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _prefix_arg(text: str) -> str:
+    """argparse type: a key prefix ending in / (teleop_bridge/)."""
+    import re
+
+    if not re.fullmatch(r"([A-Za-z0-9_-]+/)+", text):
+        raise argparse.ArgumentTypeError(f"expected a key prefix such as teleop_bridge/, found {text!r}")
+    return text
+
+
+def _name_arg(text: str) -> str:
+    """argparse type: a bridge name (one key segment, no wildcards)."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.-]{0,63}", text):
+        raise argparse.ArgumentTypeError(f"expected a bridge name (a letter, then letters, digits, _ . -), found {text!r}")
+    return text
+
+
 def _bench(args) -> int:
     from . import bench
 
@@ -594,8 +650,14 @@ def _bench(args) -> int:
         from .bench_zenoh import loop_crtk_zenoh
 
         out = loop_crtk_zenoh(seconds=args.seconds)
+    elif args.what == "gil":
+        from .bench_monitor import gil
+
+        out = gil(seconds=args.seconds, switch_interval=args.switch_interval)
     else:
-        out = bench.loop(seconds=args.seconds)
+        out = bench.loop(seconds=args.seconds, telemetry=args.telemetry, rounds=args.rounds,
+                         switch_interval=args.switch_interval, modes=tuple(args.mode) if args.mode else None,
+                         align=not args.no_align)
     print(json.dumps(out, indent=2))
     return EXIT_OK
 
@@ -638,11 +700,35 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check-config", help="validate a configuration file")
     c.add_argument("file")
     c.set_defaults(func=_check_config)
+    mo = sub.add_parser("monitor", help="a live terminal view of bridges over zenoh (state, forces, constraint "
+                        "margins, loop lateness, events); Ctrl-C quits")
+    mo.add_argument("names", nargs="*", type=_name_arg, metavar="NAME",
+                    help="bridges to watch (default: every bridge found)")
+    mo.add_argument("--connect", type=_endpoint_arg, action="append",
+                    help="zenoh endpoint to connect to, repeatable (default tcp/127.0.0.1:7447)")
+    mo.add_argument("--zenoh-config", metavar="FILE",
+                    help="zenoh JSON5 file (e.g. deploy/zenoh/monitor.json5: the lab router, user/password)")
+    mo.add_argument("--prefix", type=_prefix_arg, default="teleop_bridge/", help="key prefix (default teleop_bridge/)")
+    mo.add_argument("--find-timeout", type=_float_arg("seconds", "expected seconds", "expected seconds in (0, 600]",
+                                                      lambda v: 0.0 < v <= 600.0), default=3.0,
+                    help="a named bridge without a liveliness token after this long is NOT FOUND (default 3 s)")
+    mo.add_argument("--duration", type=_seconds_arg, help="quit after this many seconds (default: at Ctrl-C)")
+    mo.set_defaults(func=_monitor)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "can"])
+    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "can", "gil"])
     b.add_argument("--driver", choices=["mock", "crtk_zenoh", "can402"], default="mock",
                    help="loop: mock devices (default), crtk_zenoh against sim-dvrk or can402 against sim-can in "
                         "another process (reported next to the mock run)")
+    b.add_argument("--telemetry", action="store_true",
+                   help="loop: each run without and with the remote-monitoring publisher (zenoh on loopback)")
+    b.add_argument("--no-align", action="store_true",
+                   help="loop --telemetry: the publisher does not wait for the loop's idle part of the period")
+    b.add_argument("--rounds", type=_steps_arg, default=1, help="loop --telemetry: rounds of off/on (alternating)")
+    b.add_argument("--mode", action="append", choices=["default", "fifo"],
+                   help="loop: only these (default: default, and fifo where permitted)")
+    b.add_argument("--switch-interval", type=_float_arg("seconds", "expected seconds", "expected seconds in [1e-6, 0.1]",
+                                                        lambda v: 1e-6 <= v <= 0.1),
+                   help="loop, gil: sys.setswitchinterval for the bench (Python's default 0.005)")
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
     b.add_argument("--seconds", type=_seconds_arg, default=10.0,
                    help="loop, zenoh: seconds per run; can: seconds per measurement (default 10)")
@@ -653,6 +739,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "deploy/configs/dvrk-zenoh.toml)")
     f.add_argument("--listen", type=_endpoint_arg,
                    help="zenoh endpoint to listen on (default: the workcell's [zenoh] connect[0])")
+    f.add_argument("--zenoh-config", metavar="FILE",
+                   help="the fake's own zenoh JSON5 file (mode, endpoints, user/password), e.g. "
+                        "deploy/zenoh/sim-dvrk.json5 to serve through the lab router; multicast scouting stays off")
     f.add_argument("--rate", type=_rate_arg, default=1000.0, help="loop rate in Hz (default 1000)")
     f.add_argument("--ros-period", type=_ros_period_arg, default=0.001,
                    help="period of the data streams in s (default 0.001; 0.01 is the dVRK console's default)")
