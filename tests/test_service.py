@@ -634,8 +634,12 @@ def test_the_lock_pins_every_dependency_with_hashes_and_the_installs_use_it():
 
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     wanted = list(project["dependencies"])
-    for extra in project.get("optional-dependencies", {}).values():
-        wanted += extra
+    # the extras the lock is resolved with (Makefile LOCK_EXTRAS); `reference` (DQ Robotics, a
+    # pre-release, for one bench figure) is installed by hand and stays out of the lock
+    extras = re.findall(r"--extra (\S+)", re.search(r"^LOCK_EXTRAS :=(.*)$", (REPO / "Makefile").read_text(), re.M).group(1))
+    assert "test" in extras
+    for extra in extras:
+        wanted += project["optional-dependencies"][extra]
     text = (REPO / "requirements.lock").read_text()
     pins = dict(re.findall(r"^([A-Za-z0-9_.-]+)==(\S+)", text, re.M))
     norm = {re.sub(r"[-_.]+", "-", k).lower(): v for k, v in pins.items()}
