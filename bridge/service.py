@@ -96,6 +96,7 @@ class Service:
         self.clock = RealClock()
         self.bridge: Bridge | None = None
         self.runner: Runner | None = None
+        self.monitor = None          # bridge.monitor_pub.MonitorPublisher ([monitoring] enabled)
 
     def sink(self, event) -> None:
         for out in self.outputs:
@@ -136,6 +137,10 @@ class Service:
                f"{self.out_dir}")
         try:
             self.open_operator_paths()
+            # the publisher's thread starts here, before the loop takes its real-time settings
+            from .monitor_pub import start_monitoring
+
+            self.monitor = start_monitoring(self.wc, b, self.runner)
             self.runner.run(None, enable=False, should_stop=self.stop, notifier=self.notifier,
                             commands=self.commands.queue, stop_if_startup_fails=True)
         finally:
@@ -145,6 +150,12 @@ class Service:
         return EXIT_OK
 
     def close(self) -> None:
+        if self.monitor is not None:   # after the shutdown event: its liveliness token goes last
+            try:
+                self.monitor.close()
+            except Exception as exc:
+                print(f"teleop-bridge: closing the monitoring publisher: {exc}", file=sys.stderr)
+            self.monitor = None
         if self.zenoh_server is not None:
             self.zenoh_server.close()
             self.zenoh_server = None

@@ -700,3 +700,51 @@ def test_serve_exits_4_with_a_log_line_when_the_operator_session_cannot_open(tmp
     assert lines[-1]["level"] == "error" and "the service stopped" in lines[-1]["message"]
     assert serve(str(tmp_path / "none.toml"), str(tmp_path), "text", False, _config_errors) == 3
     assert "configuration error" in capsys.readouterr().out
+
+
+def test_serve_publishes_its_status_for_monitors_and_withdraws_its_token_at_the_stop(tmp_path):
+    """With [monitoring] enabled the service starts the publisher: a monitor on loopback sees the
+    status (DISABLED: the service never enables itself) and the bridge's liveliness token, which
+    goes when the service stops on SIGTERM (exit 0)."""
+    zenoh = pytest.importorskip("zenoh")
+    port = _free_port()
+    c = zenoh.Config()
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    z = zenoh.open(c)
+    try:
+        status = z.declare_subscriber("teleop_bridge/*/status", zenoh.handlers.RingChannel(100))
+        wc = W.load(_service_workcell(tmp_path), {"realtime": True, "monitoring.enabled": True,
+                                                  "monitoring.zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]}})
+        seen, tokens = [], []
+
+        def monitor():
+            t_end = time.monotonic() + START_TIMEOUT_S
+            while not seen and time.monotonic() < t_end:
+                s = status.try_recv()
+                if s is None:
+                    time.sleep(0.02)
+                    continue
+                seen.append((str(s.key_expr), json.loads(s.payload.to_bytes())))
+            tokens.append([str(r.ok.key_expr) for r in z.liveliness().get("teleop_bridge/**", timeout=5.0)
+                           if r.ok is not None])
+            os.kill(os.getpid(), signal.SIGTERM)
+
+        out = tmp_path / "session"
+        out.mkdir()
+        with SignalStop() as stop:
+            svc = Service(wc, out, None, None, None, stop)
+            svc.build()
+            th = threading.Thread(target=monitor, daemon=True)
+            th.start()
+            rc = svc.run()
+            th.join(10)
+        assert rc == 0
+        (key, st), = seen
+        assert key == f"teleop_bridge/{wc.name}/status" and st["state"] == "DISABLED"
+        assert tokens and any(wc.name in t for t in tokens[0]), tokens
+        assert svc.monitor is None                              # closed with the service
+        left = [str(r.ok.key_expr) for r in z.liveliness().get("teleop_bridge/**", timeout=2.0) if r.ok is not None]
+        assert not any(wc.name in t for t in left), left
+    finally:
+        z.close()
