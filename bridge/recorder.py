@@ -15,27 +15,52 @@ from controllers.constraints import RESTRICTED
 
 
 
-MAX_ROWS = 600_000  # about 270 MB for two 7-DOF arms; longer runs are decimated to fit
+MAX_ROWS = 600_000  # about 400 MB for two 7-DOF arms and 40 VFI rows; longer runs are decimated to fit
+
+# The per-cycle arrays of a Recorder, in the order of a CycleRecord's fields (the MCAP reader,
+# bridge.recording, fills the same ones).
+ARRAYS = ("t", "q_cmd", "q_meas", "qdot", "t_d", "r_d", "state", "force", "master_pos", "dist",
+          "step_us", "qp_ok", "qp_daqp")
+
+
+def decimation(cycles: int) -> int:
+    """Record every ``decimation(cycles)``-th cycle of a run of ``cycles`` so that it fits in MAX_ROWS."""
+    return -(-max(1, int(cycles)) // MAX_ROWS)  # ceil
 
 
 class Recorder:
     """Fixed-capacity arrays, one row per recorded cycle, allocated once, filled from the
     bridge's cycle records (``record``). A run longer than MAX_ROWS cycles records every
-    ``every``-th cycle; when full, recording stops."""
+    ``every``-th cycle; when full, recording stops. ``bridge`` gives the shape (any object with
+    ``kins``, ``pairs`` and ``qp``); ``Recorder.of_shape`` makes one without a bridge (the MCAP
+    reader fills one from a recording, so plots and summaries read the same structure)."""
 
     def __init__(self, bridge, capacity: int):
+        nq = sum(k.n for k in bridge.kins)
+        self._allocate(nq, len(bridge.kins), len(bridge.pairs), bridge.qp.m, capacity)
+        self.cols = bridge.qp.cols
+
+    @classmethod
+    def of_shape(cls, n_joints: int, n_robots: int, n_pairs: int, n_rows: int, capacity: int,
+                 cols=None) -> "Recorder":
+        self = cls.__new__(cls)
+        self._allocate(n_joints, n_robots, n_pairs, n_rows, capacity)
+        self.cols = cols
+        return self
+
+    def _allocate(self, nq: int, R: int, P: int, m: int, capacity: int) -> None:
         capacity = max(1, int(capacity))
-        self.every = -(-capacity // MAX_ROWS)  # ceil
+        self.every = decimation(capacity)
         self.capacity = -(-capacity // self.every)
         self.n = 0
         self._k = 0
         self.full = False
-        nq = sum(k.n for k in bridge.kins)
-        R, P = len(bridge.kins), len(bridge.pairs)
         c = self.capacity
         self.t = np.zeros(c)
         self.q_cmd = np.zeros((c, nq))
         self.q_meas = np.full((c, nq), np.nan)
+        self.qdot = np.zeros((c, nq))
+        self.dist = np.full((c, m), np.nan)
         self.t_d = np.zeros((c, R, 3))
         self.r_d = np.zeros((c, R, 4))
         self.state = np.zeros((c, P), dtype=np.int8)
@@ -44,7 +69,6 @@ class Recorder:
         self.step_us = np.zeros(c)
         self.qp_ok = np.zeros(c, dtype=bool)
         self.qp_daqp = np.zeros(c, dtype=bool)
-        self.cols = bridge.qp.cols
 
     def record(self, rec) -> None:
         """Copy one cycle record (``bridge.cycle.CycleRecord``) into the next row."""
@@ -58,6 +82,8 @@ class Recorder:
         self.t[i] = rec.t
         self.q_cmd[i] = rec.q_cmd
         self.q_meas[i] = rec.q_meas
+        self.qdot[i] = rec.qdot
+        self.dist[i] = rec.dist
         self.t_d[i] = rec.t_d
         self.r_d[i] = rec.r_d
         self.state[i] = rec.state
@@ -72,7 +98,8 @@ class Recorder:
     def encoder_metrics(self, bridge, every: int = 1) -> dict:
         """Tip positions and constraint distances (m) from the measured joints, every ``every``
         recorded cycles, on copies of the bridge's kinematics (call after the loop has stopped:
-        the constraints' own slack buffers are reused)."""
+        the constraints' own slack buffers are reused). ``bridge``: anything with the ``kins``
+        and ``qp`` of the run (a Bridge, or a scene rebuilt from a recording's workcell)."""
         idx = np.arange(0, self.n, max(1, every))
         kins, qp = [k.clone() for k in bridge.kins], bridge.qp  # own pinocchio Data, not the loop's
         tips = np.full((len(idx), len(kins), 3), np.nan)

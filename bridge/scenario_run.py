@@ -24,6 +24,7 @@ class RunResult:
     stats: object
     summary: dict
     metrics: dict
+    recording: object = None     # the recording.McapRecorder of a recorded run
 
 
 def loop_config(wc: W.Workcell) -> LoopConfig:
@@ -40,7 +41,7 @@ def loop_config(wc: W.Workcell) -> LoopConfig:
                       simulated=not wc.realtime)
 
 
-def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None) -> RunResult:
+def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, record=None) -> RunResult:
     """Build workcell ``wc``, run it on the simulated (or, with ``realtime``, the real) clock, and
     summarise it from the encoders.
 
@@ -55,15 +56,29 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None) -> Run
     bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params, on_event=on_event)
     bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
     runner = Runner(bridge, loop, clock)
+    recorder = None
+    if record is not None:
+        from .recording import McapRecorder
+
+        meta = {**scn.scene.meta, **scn.meta, "scenario": scn.name, "beta": float(scn.scene.config.beta)}
+        recorder = McapRecorder(bridge, record.path, workcell=wc, meta=meta, split_bytes=record.split_bytes,
+                                split_s=record.split_s, foxglove_port=record.foxglove_port,
+                                stats=lambda: runner.scheduler.stats)
     if stop is not None:
         stop.attach([pr.master for pr in bridge.pairs], clock.now, lambda: bridge.heartbeat)
     # the scripts start at t0; start the loop there too so operator time and run time agree
     clock.sleep_until(t0)
-    stats = runner.run(duration, progress=progress, should_stop=stop)
+    try:
+        stats = runner.run(duration, progress=progress, should_stop=stop)
+    finally:
+        if recorder is not None:
+            recorder.close()
     metrics = bridge.recorder.encoder_metrics(bridge)
     summary = summarize(scn, bridge, stats, metrics, duration, wc.realtime)
     summary["loop"]["stopped_by"] = runner.stop_reason
-    return RunResult(scn, bridge, stats, summary, metrics)
+    if recorder is not None:
+        summary["recording"] = recorder.status()
+    return RunResult(scn, bridge, stats, summary, metrics, recorder)
 
 
 def run_scenario(name: str, overrides: dict | None = None, *, beta: float | None = None,

@@ -136,6 +136,17 @@ class CycleStats:
         out["total_ns"] = self._chrono(self._total)
         return out
 
+    def window_summary(self, window: int = 1000) -> dict:
+        """Counters over all cycles; lateness and total step time (median/p99/max, us) over the
+        last ``window`` cycles (for a thread that reports while the loop runs: it copies
+        ``window`` samples, not the whole ring)."""
+        n = min(self.held, int(window))
+        i = self._idx
+        idx = (np.arange(i - n, i) % self.capacity) if n else np.zeros(0, dtype=int)
+        return {"cycles": self.cycles, "overruns": self.overruns, "skipped_slots": self.skipped_slots,
+                "window": int(n), "lateness_us": _percentiles_us(self._lateness[idx]),
+                "total_us": _percentiles_us(self._total[idx])}
+
     def summary(self) -> dict:
         """Counters over all cycles; median/p99/max in microseconds over the held samples.
 

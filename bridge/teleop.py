@@ -27,6 +27,7 @@ dVRK PID) and are what every reported distance is computed from.
 """
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -151,6 +152,7 @@ class Bridge:
         self.cycles = CycleLog(sum(n), len(n), len(self.pairs), n_rows=self.qp.m)
         self.recorder = None
         self.taps: list = []   # bridge.tap.CycleTap: records for telemetry/recording threads
+        self._posted: collections.deque = collections.deque()   # events from other threads (post)
 
     # ------------------------------------------------------------------ operator interface
     @property
@@ -299,6 +301,11 @@ class Bridge:
         self.taps.append(tap)
         return tap
 
+    def post(self, level: Level, source: str, code: Code, message: str) -> None:
+        """An event from another thread (the recorder's writer, a telemetry publisher): emitted by
+        the loop thread in its next publish phase, so the event log has one writer."""
+        self._posted.append((level, source, code, message))
+
     def publish(self) -> None:
         """Hand this cycle's record to the recorder (if any) and to the taps (copies for other
         threads: no encoding, no I/O here), then start the next record."""
@@ -310,6 +317,9 @@ class Bridge:
             except Exception as exc:  # recording is off the critical path: say so, keep going
                 self.emit(Level.WARNING, "recorder", Code.RECORDER_ERROR, f"recording stopped: {exc}")
                 self.recorder = None
+        posted = self._posted
+        while posted:
+            self.emit(*posted.popleft())
         self.cycles.advance()
 
     # ------------------------------------------------------------------ update, in order

@@ -390,6 +390,25 @@ class SimSection(Strict):
     hard_stop_margin_m: Annotated[float, Field(ge=0.0, le=0.1)] = 0.005
 
 
+class RecordingSection(Strict):
+    """MCAP recording of every run (``teleop-bridge run --record FILE`` turns it on for one run and
+    names the file). Relative paths are taken from the folder of the workcell file."""
+
+    enabled: bool = False
+    path: Annotated[str, Field(min_length=1, description="the recording's file (.mcap)")] | None = None
+    dir: Annotated[str, Field(min_length=1, description="folder for recordings named TIME-WORKCELL.mcap "
+                                                        "(default: the run folder)")] | None = None
+    split_size_mb: Annotated[float, Field(gt=0.0, le=1e6, description="MB; start a new file past this size")] | None = None
+    split_duration_s: Annotated[float, Field(gt=0.0, le=DURATION_MAX_S,
+                                             description="s of run time; start a new file after this long")] | None = None
+
+    @model_validator(mode="after")
+    def _one_place(self):
+        if self.path is not None and self.dir is not None:
+            raise ValueError("give path or dir, not both")
+        return self
+
+
 class Workcell(Strict):
     """A teleoperation workcell (one TOML file)."""
 
@@ -407,6 +426,7 @@ class Workcell(Strict):
     zenoh: ZenohSection | None = None
     can: CanSection | None = None
     sim: SimSection = SimSection()
+    recording: RecordingSection = RecordingSection()
 
     source: ClassVar[str] = "<config>"
 
@@ -658,6 +678,13 @@ def parse(data: dict, source: str = "<config>", overrides: dict | None = None,
     if issues:
         raise ConfigError(source, issues)
     return wc
+
+
+def effective(wc: Workcell) -> dict:
+    """The workcell as validated (defaults filled in, overrides applied) as plain JSON values, the
+    keys as the file spells them: ``parse(effective(wc), ..., base_dir=base_dir_of(wc))`` gives
+    ``wc`` back (a recording carries it)."""
+    return wc.model_dump(mode="json", by_alias=True, exclude_none=True)
 
 
 def source_of(wc: Workcell) -> str:
