@@ -2,6 +2,8 @@
 
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
+                    [--record FILE.mcap] [--foxglove PORT]
+  teleop-bridge plot FILE.mcap|DIR ... [--out DIR]   (the scenario plots from a recording)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge bench controller|loop|soak|zenoh
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
@@ -103,6 +105,17 @@ def _float_arg(doc: str, not_a_number: str, out_of_range: str, ok):
 
 _heartbeat_arg = _float_arg("a watchdog in ms, in [5, 1000]", "expected milliseconds in [5, 1000]",
                             "expected milliseconds in [5, 1000]", lambda v: 5.0 <= v <= 1000.0)
+
+
+def _port_arg(text: str) -> int:
+    """argparse type: a TCP port in [1, 65535] (0: any free port)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, found {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in [0, 65535], found {text}")
+    return v
 
 
 def _steps_arg(text: str) -> int:
@@ -235,6 +248,11 @@ def _run(args) -> int:
     summary_path = summary_path or out_dir / "summary.json"
     plots_dir = plots_dir or out_dir
     events_path = out_dir / "events.jsonl"
+    try:
+        record = _record_options(args, wc, out_dir, stamp, name)
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
 
     from .event_file import EventFileWriter
     from .plots import plot_run
@@ -251,7 +269,12 @@ def _run(args) -> int:
         writer = EventFileWriter(events_path.open("w"))
         try:
             res = run_workcell(wc, progress=None if args.quiet else _progress_printer(), on_event=writer.put,
-                               stop=stop)
+                               stop=stop, record=record)
+        except _recording_start_errors() as exc:
+            writer.close()
+            print(f"teleop-bridge: {'--foxglove' if record and record.foxglove_port and 'port' in str(exc).lower() else '--record'}: "
+                  f"cannot start recording: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         finally:
             writer_done = writer.close()
         summary = res.summary
@@ -263,6 +286,15 @@ def _run(args) -> int:
         print()
         print(f"summary: {summary_path}")
         print(f"events:  {events_path}")
+        rs = summary.get("recording")
+        if rs:
+            for f in rs["files"]:
+                print(f"record:  {f}")
+            if rs["error"]:
+                print(f"teleop-bridge: recording stopped early: {rs['error']} ({rs['records']} cycles recorded); "
+                      f"teleoperation went on", file=sys.stderr)
+            elif rs["missed"]:
+                print(f"teleop-bridge: the recorder missed {rs['missed']} cycle records (too slow)", file=sys.stderr)
         for p in pngs:
             print(f"plot:    {p}")
         if not pngs:
@@ -285,6 +317,65 @@ def _run(args) -> int:
             print(f"teleop-bridge: the run ended in FAULT ({res.bridge.fault_reason}); exit status {EXIT_FAULT}",
                   file=sys.stderr)
             return EXIT_FAULT
+    return EXIT_OK
+
+
+def _recording_start_errors():
+    from .recording import RecordingError
+
+    return (OSError, RuntimeError, RecordingError)
+
+
+def _record_options(args, wc, out_dir: pathlib.Path, stamp: str, name: str):
+    """The run's recording: ``--record FILE`` or the workcell's ``[recording]`` (enabled), or None.
+    The file's folder is checked (and created) before the run."""
+    from . import workcell as W
+    from .recording import RecordOptions
+
+    rc = wc.recording
+    if args.record:
+        path = _writable_file("--record", args.record)
+    elif rc.enabled or args.foxglove is not None:
+        base = W.base_dir_of(wc)
+        if rc.path:
+            path = _writable_file("recording.path", base / rc.path)
+        elif rc.dir:
+            path = _writable_dir("recording.dir", base / rc.dir) / f"{stamp}-{name}.mcap"
+        else:
+            path = out_dir / "recording.mcap"
+    else:
+        return None
+    split_bytes = None if rc.split_size_mb is None else int(rc.split_size_mb * 1e6)
+    return RecordOptions(pathlib.Path(path), split_bytes, rc.split_duration_s, args.foxglove)
+
+
+def _plot(args) -> int:
+    from .plots import PlotData, plot
+    from .recording import RecordingError, read
+
+    try:
+        rec = read(args.files)
+    except RecordingError as exc:
+        print(f"teleop-bridge: plot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        out = _writable_dir("--out", args.out)
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        data = PlotData.of_recording(rec)
+    except Exception as exc:   # a workcell whose models are not on this machine, ...
+        print(f"teleop-bridge: plot: {rec.files[0]}: cannot rebuild the recorded workcell here: "
+              f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    pngs = plot(data, out)
+    n = rec.recorder.n
+    print(f"{', '.join(map(str, rec.files))}: workcell {rec.name}, {n} cycles, {len(rec.events)} events")
+    for p in pngs:
+        print(f"plot:    {p}")
+    if not pngs:
+        print(f"plots:   none (the recording has {n} cycles)")
     return EXIT_OK
 
 
@@ -483,7 +574,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--plots", help="write the PNG plots here (default: in the run folder)")
     r.add_argument("--out", default="runs", help="folder for run outputs (default: runs/)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--record", metavar="FILE.mcap",
+                   help="record the run to MCAP (Foxglove); default: the workcell's [recording] table")
+    r.add_argument("--foxglove", type=_port_arg, metavar="PORT",
+                   help="serve the recording's channels live to Foxglove on ws://127.0.0.1:PORT (records too)")
     r.set_defaults(func=_run)
+    pl = sub.add_parser("plot", help="the scenario plots (PNG) from an MCAP recording")
+    pl.add_argument("files", nargs="+", metavar="FILE.mcap",
+                    help="a recording, a part of a split one (its other parts are found), or a folder")
+    pl.add_argument("--out", default=".", help="folder for the PNGs (default: the current folder)")
+    pl.set_defaults(func=_plot)
     c = sub.add_parser("check-config", help="validate a configuration file")
     c.add_argument("file")
     c.set_defaults(func=_check_config)
