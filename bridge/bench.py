@@ -5,6 +5,7 @@ import collections
 import ctypes
 import gc
 import math
+import pathlib
 import sys
 import time
 
@@ -97,35 +98,42 @@ def _quadprog_time(qp) -> float:
     return (time.perf_counter() - t) * 1e6
 
 
-def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
-    """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
-    (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
-    CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted."""
+def _mock_loop(period_s: float, rt):
+    """The infant controller with mock devices on the real clock (``bench loop``, ``bench record``)."""
     from drivers import create
     from sim_backends.scenes import infant_scene
 
     from .clock import RealClock
-    from .realtime import RealtimeSettings, fifo_permitted
     from .runtime import LoopConfig, Runner
     from .teleop import Bridge, PairConfig, TeleopParams
+
+    sc = infant_scene()
+    clock = RealClock()
+    t0, r0 = sc.home_targets()
+    slaves = [create("slave", "mock", name=k.name, n_joints=k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
+    masters = [create("master", "mock", name=f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
+                      trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
+                                                                  0.01 * math.sin(0.5 * t)]), r)))
+               for i, r in enumerate(r0)]
+    pairs = [PairConfig(f"p{i}", m.name, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
+    bridge = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=period_s))
+    runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
+                                       simulated=False), clock)
+    return bridge, runner
+
+
+def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
+    """The real-clock loop at 1 kHz with the infant controller and mock devices: ``default``
+    (no real-time privileges used; gc frozen) and ``fifo`` (SCHED_FIFO 80, pinned to the last
+    CPU, mlockall, gc frozen, /dev/cpu_dma_latency held at 0) when SCHED_FIFO is permitted."""
+    from .realtime import RealtimeSettings, fifo_permitted
 
     runs = {"default": RealtimeSettings(freeze_gc=True)}
     if fifo_permitted():
         runs["fifo"] = RealtimeSettings.recommended()
     out = {}
     for label, rt in runs.items():
-        sc = infant_scene()
-        clock = RealClock()
-        t0, r0 = sc.home_targets()
-        slaves = [create("slave", "mock", name=k.name, n_joints=k.n, q0=q, clock=clock) for k, q in zip(sc.kins, sc.q0)]
-        masters = [create("master", "mock", name=f"M{i}", events=[(0.0, "operator_present", True)], clock=clock,
-                          trajectory=(lambda t, r=r, i=i: (np.array([0.03 * math.cos(t + i), 0.03 * math.sin(t + i),
-                                                                      0.01 * math.sin(0.5 * t)]), r)))
-                   for i, r in enumerate(r0)]
-        pairs = [PairConfig(f"p{i}", m.name, i, scale=1.0 / 3.0, eta_f=100.0) for i, m in enumerate(masters)]
-        bridge = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=period_s))
-        runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
-                                           simulated=False), clock)
+        bridge, runner = _mock_loop(period_s, rt)
         stats = runner.run(seconds)
         s = stats.summary()
         cycles = s["cycles"]
@@ -138,6 +146,54 @@ def loop(seconds: float = 10.0, period_s: float = 0.001) -> dict:
             "qp_failures": bridge.qp_failures_total,
         }
     return out
+
+
+def record(seconds: float = 5.0, rounds: int = 3, period_s: float = 0.001) -> dict:
+    """What MCAP recording costs the loop: the ``bench loop`` set-up (real clock, 1 kHz, no
+    real-time privileges, gc frozen) run ``rounds`` times without and with a ``McapRecorder``,
+    alternating (off, on, off, on, ...) so that a changing machine load hits both alike. Reports
+    lateness (wake time minus deadline) and the publish phase per mode over all its cycles, and
+    the recorder's counts (records, missed, bytes, the writer thread's CPU time per record)."""
+    import tempfile
+
+    from .realtime import RealtimeSettings
+    from .recording import McapRecorder
+
+    lat = {"off": [], "on": []}
+    pub = {"off": [], "on": []}
+    info = []
+    with tempfile.TemporaryDirectory(prefix="bench-record-") as tmp:
+        for i in range(int(rounds)):
+            for mode in ("off", "on"):
+                bridge, runner = _mock_loop(period_s, RealtimeSettings(freeze_gc=True))
+                rec = None
+                if mode == "on":
+                    rec = McapRecorder(bridge, pathlib.Path(tmp) / f"r{i}.mcap",
+                                       stats=lambda runner=runner: runner.scheduler.stats)
+                try:
+                    stats = runner.run(seconds)
+                finally:
+                    if rec is not None:
+                        rec.close()
+                smp = stats.samples()
+                lat[mode].append(smp["lateness_ns"] / 1e3)
+                pub[mode].append(smp["publish"][smp["publish"] >= 0] / 1e3)
+                if rec is not None:
+                    st = rec.status()
+                    info.append({"records": st["records"], "missed": st["missed"], "bytes": st["bytes"],
+                                 "writer_cpu_us_per_record": round(rec.cpu_s / max(1, st["records"]) * 1e6, 1),
+                                 "error": st["error"]})
+
+    def pct(x):
+        x = np.concatenate(x)
+        return {"cycles": int(x.size), "median": round(float(np.median(x)), 1),
+                "p99": round(float(np.percentile(x, 99)), 1), "p99.9": round(float(np.percentile(x, 99.9)), 1),
+                "max": round(float(x.max()), 1)}
+
+    return {"seconds_per_run": seconds, "rounds": rounds, "period_s": period_s,
+            "lateness_us": {m: pct(v) for m, v in lat.items()},
+            "publish_phase_us": {m: pct(v) for m, v in pub.items()},
+            "recorder": info, "switch_interval_s": sys.getswitchinterval()}
 
 
 # ----------------------------------------------------------------------------- soak

@@ -5,7 +5,7 @@
                     [--record FILE.mcap] [--foxglove PORT]
   teleop-bridge plot FILE.mcap|DIR ... [--out DIR]   (the scenario plots from a recording)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
-  teleop-bridge bench controller|loop|soak|zenoh
+  teleop-bridge bench controller|loop|record|soak|zenoh
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
 
@@ -543,6 +543,8 @@ def _bench(args) -> int:
         out = bench.controller(steps=args.steps)
     elif args.what == "soak":
         out = bench.soak(minutes=args.minutes)
+    elif args.what == "record":
+        out = bench.record(seconds=args.seconds, rounds=args.rounds)
     elif args.what == "zenoh":
         from .bench_zenoh import zenoh
 
@@ -588,12 +590,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file")
     c.set_defaults(func=_check_config)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh"])
+    b.add_argument("what", choices=["controller", "loop", "record", "soak", "zenoh"])
     b.add_argument("--driver", choices=["mock", "crtk_zenoh"], default="mock",
                    help="loop: mock devices (default), or crtk_zenoh against sim-dvrk in another process "
                         "(reported next to the mock run)")
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
     b.add_argument("--seconds", type=_seconds_arg, default=10.0, help="loop: seconds per run")
+    b.add_argument("--rounds", type=_steps_arg, default=3, help="record: runs without and with recording, each")
     b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")
     b.set_defaults(func=_bench)
     f = sub.add_parser("sim-dvrk", help="a fake dVRK: serve the workcell's crtk_zenoh robots and masters over zenoh")

@@ -54,6 +54,7 @@ from .recorder import Recorder, decimation
 __all__ = ["RecordOptions", "McapRecorder", "Recording", "RecordingError", "read", "part_path"]
 
 PROFILE = "ros2"
+MAGIC = b"\x89MCAP0\r\n"
 META_NAME = "teleop_bridge"
 FORMAT_VERSION = "1"
 
@@ -304,17 +305,27 @@ class McapRecorder:
 
     def __init__(self, bridge, path, *, workcell=None, meta: dict | None = None, split_bytes: int | None = None,
                  split_s: float | None = None, foxglove_port: int | None = None, foxglove_host: str = "127.0.0.1",
-                 stats=None, slots: int = 4096, interval_s: float = 0.02, chunk_size: int = 256 * 1024,
+                 stats=None, slots: int = 4096, interval_s: float = 0.02,
+                 burst: int = 2, pause_s: float = 2e-4, chunk_size: int = 256 * 1024,
                  fail=None, wall_offset_s: float | None = None):
+        import logging
+
         import foxglove
         from foxglove.channels import LogChannel
+
+        # the SDK logs every message it cannot write after a failure; _File sees the first error
+        # and the recorder reports it once (an event), so those lines are kept out of the journal
+        logging.getLogger("foxglove.log_sink_set").setLevel(logging.CRITICAL)
 
         self.path = pathlib.Path(path)
         self.split_bytes = split_bytes
         self.split_s = split_s
         self.interval_s = float(interval_s)
+        self.burst = int(burst)
+        self.pause_s = float(pause_s)
         self.chunk_size = int(chunk_size)
         self._bridge = bridge
+        self._cols = list(bridge.qp.cols)
         self._stats = stats             # callable -> scheduler.CycleStats (loop timing), or None
         self._fail = fail
         kins = bridge.kins
@@ -342,8 +353,9 @@ class McapRecorder:
                               data=self.layout.constraints_schema.encode())
 
         def ch(topic, schema, **md):
+            # the SDK's BaseChannel: log(bytes, log_time) without the Python wrapper's type checks
             return foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.ctx,
-                                    metadata={k: str(v) for k, v in md.items()})
+                                    metadata={k: str(v) for k, v in md.items()}).base
 
         L = self.layout
         self._robot_ch = [(ch(f"/{r}/measured_js", sch["sensor_msgs/msg/JointState"], robot=r),
@@ -370,6 +382,7 @@ class McapRecorder:
         self.events_written = 0
         self.events_dropped = 0
         self.bytes = 0
+        self.cpu_s = 0.0               # CPU time of the writer thread (when it has finished)
         self._writer = None
         self._file: _File | None = None
         self._part_t0: float | None = None
@@ -394,19 +407,33 @@ class McapRecorder:
 
     # ------------------------------------------------------------------ the writer thread
     def _run(self) -> None:
-        while True:
-            stopping = self._stop.wait(self.interval_s)
-            if self.error is None:
-                try:
-                    self._drain()
-                except Exception as exc:     # any failure: stop recording, the loop goes on
-                    self._failed(exc)
-            if stopping:
-                return
+        c0 = time.thread_time()
+        try:
+            while True:
+                stopping = self._stop.wait(self.interval_s)
+                while self.error is None:
+                    try:
+                        n = self._drain(self.burst)
+                    except Exception as exc:     # any failure: stop recording, the loop goes on
+                        self._failed(exc)
+                        break
+                    if n < self.burst:
+                        break
+                    # the GIL: a short burst, then a real sleep, so the loop thread waking at its
+                    # deadline waits for at most one burst, not for a whole batch
+                    time.sleep(self.pause_s)
+                if stopping:
+                    return
+        finally:
+            self.cpu_s = time.thread_time() - c0
 
-    def _drain(self) -> None:
+    def _drain(self, limit: int | None = None) -> int:
+        """Write up to ``limit`` cycle records and the queued events; the records written."""
         L = self.layout
-        for rec in self.reader.take():
+        cols = self._cols
+        done = 0
+        for rec in self.reader.take(limit):
+            done += 1
             if self._part_t0 is None:
                 self._part_t0 = rec.t
             elif (self.split_s is not None and rec.t - self._part_t0 >= self.split_s) or \
@@ -415,39 +442,39 @@ class McapRecorder:
             ns = self._ns(rec.t)
             sec, nsec = divmod(ns, 1_000_000_000)
             for r, (mj, sj, dc) in enumerate(self._robot_ch):
-                s = self._bridge.qp.cols[r]
+                s = cols[r]
                 m = L.measured[r]
                 m.set_stamp(sec, nsec)
                 m.views[0][:] = rec.q_meas[s]
-                mj.log(bytes(m.buf), log_time=ns)
+                mj.log(bytes(m.buf), ns)
                 m = L.setpoint[r]
                 m.set_stamp(sec, nsec)
                 m.views[0][:] = rec.q_cmd[s]
                 m.views[1][:] = rec.qdot[s]
-                sj.log(bytes(m.buf), log_time=ns)
+                sj.log(bytes(m.buf), ns)
                 m = L.desired[r]
                 m.set_stamp(sec, nsec)
                 v = m.views[0]
                 v[:3] = rec.t_d[r]
                 v[3:6] = rec.r_d[r, 1:]      # ROS order x, y, z, w
                 v[6] = rec.r_d[r, 0]
-                dc.log(bytes(m.buf), log_time=ns)
+                dc.log(bytes(m.buf), ns)
             for p, (fc, mc) in enumerate(self._pair_ch):
                 m = L.force[p]
                 m.set_stamp(sec, nsec)
                 m.views[0][:3] = rec.force[p]
-                fc.log(bytes(m.buf), log_time=ns)
+                fc.log(bytes(m.buf), ns)
                 m = L.master_pos[p]
                 m.set_stamp(sec, nsec)
                 m.views[0][:] = rec.master_pos[p]
-                mc.log(bytes(m.buf), log_time=ns)
+                mc.log(bytes(m.buf), ns)
             c = L.cycle
             c.set_stamp(sec, nsec)
-            self._cycle_ch.log(L.cycle_bytes(rec), log_time=ns)
+            self._cycle_ch.log(L.cycle_bytes(rec), ns)
             d = L.dist
             d.set_stamp(sec, nsec)
             d.views[0][:] = rec.dist
-            self._dist_ch.log(bytes(d.buf), log_time=ns)
+            self._dist_ch.log(bytes(d.buf), ns)
             self.records += 1
             if self._file.error is not None:
                 raise self._file.error
@@ -457,6 +484,7 @@ class McapRecorder:
         self._write_events()
         if self._file.error is not None:
             raise self._file.error
+        return done
 
     def _write_events(self) -> None:
         from foxglove.messages import Log, LogLevel, Timestamp
@@ -666,13 +694,16 @@ def read(paths) -> Recording:
     for f in files:
         try:
             with open(f, "rb") as fh:
+                if fh.read(len(MAGIC)) != MAGIC:
+                    raise RecordingError(f"{f}: not an MCAP file (it does not start with the MCAP magic bytes)")
+                fh.seek(0)
                 r = make_reader(fh)
                 meta = _summary_meta(r, f)
                 parts.append((f, meta))
         except RecordingError:
             raise
         except (McapError, OSError, ValueError, EOFError, struct.error, KeyError) as exc:
-            raise RecordingError(f"{f}: not a readable MCAP file ({_describe(exc)})") from None
+            raise RecordingError(f"{f}: truncated or corrupt MCAP file ({_describe(exc)})") from None
     ids = {m.get("recording_id") for _, m in parts}
     if len(ids) > 1:
         first = parts[0][1].get("recording_id")
@@ -710,7 +741,7 @@ def read(paths) -> Recording:
                 with open(f, "rb") as fh:
                     yield from make_reader(fh).iter_messages(topics=topics)
             except (McapError, OSError, ValueError, EOFError, struct.error, KeyError) as exc:
-                raise RecordingError(f"{f}: truncated or corrupt MCAP ({_describe(exc)})") from None
+                raise RecordingError(f"{f}: truncated or corrupt MCAP file ({_describe(exc)})") from None
 
     # first pass: the cycles (their log times index every other channel)
     times, cyc = [], []
