@@ -219,6 +219,30 @@ class _Layout:
         d.header("")
         d.f64(len(rows))
         self.dist = d.done()
+        # the fixed-layout messages of a cycle, in logging order, with where their numbers come
+        # from in the flat record (q_meas, q_cmd, qdot, t_d, r_d, force, master_pos, dist)
+        nq = sum(len(j) for j in joints)
+        R, P = len(robots), len(pairs)
+        o_qm, o_qc, o_qd, o_td = 0, nq, 2 * nq, 3 * nq
+        o_rd = o_td + 3 * R
+        o_f = o_rd + 4 * R
+        o_mp = o_f + 3 * P
+        o_d = o_mp + 3 * P
+        self.n_flat = o_d + len(rows)
+        cols, a = [], 0
+        for j in joints:
+            cols.append(np.arange(a, a + len(j)))
+            a += len(j)
+        msgs = []
+        for r in range(R):
+            msgs.append((self.measured[r], [o_qm + cols[r], None, None]))
+            msgs.append((self.setpoint[r], [o_qc + cols[r], o_qd + cols[r], None]))
+            msgs.append((self.desired[r], [np.r_[o_td + 3 * r + np.arange(3), o_rd + 4 * r + np.array([1, 2, 3, 0])]]))
+        for p in range(P):
+            msgs.append((self.force[p], [o_f + 3 * p + np.arange(3)]))
+            msgs.append((self.master_pos[p], [o_mp + 3 * p + np.arange(3)]))
+        msgs.append((self.dist, [o_d + np.arange(len(rows))]))
+        self.frame = _Frame(msgs)
 
     def cycle_bytes(self, rec: CycleRecord) -> bytes:
         c = self.cycle
@@ -230,6 +254,45 @@ class _Layout:
         if tail is None:
             tail = self._tails[key] = _strings_tail(len(c.buf), *key)
         return bytes(c.buf) + tail
+
+
+class _Frame:
+    """All fixed-layout messages of a cycle in one buffer, each at a multiple of 8 bytes, so their
+    float64s (at 4 mod 8: the CDR body starts after a 4-byte header) are slots of one float64 view
+    and their stamps slots of one int32 view: a cycle is one gather (``fill``), then a slice per
+    message."""
+
+    def __init__(self, msgs: list[tuple[_Cdr, list]]):
+        starts, pos = [], 0
+        for m, _ in msgs:
+            pos += (-pos) % 8
+            starts.append(pos)
+            pos += len(m.buf)
+        pos += (-pos) % 8 + 8
+        self.buf = bytearray(pos)
+        dst, src, sec, nsec, self.spans = [], [], [], [], []
+        for (m, srcs), a in zip(msgs, starts):
+            self.buf[a:a + len(m.buf)] = m.buf
+            self.spans.append((a, a + len(m.buf)))
+            sec.append((a + m.stamp_at) // 4)
+            nsec.append((a + m.stamp_at + 4) // 4)
+            for (off, n), s in zip(m._views, srcs):
+                if s is None:
+                    continue
+                assert len(s) <= n and (a + off - 4) % 8 == 0
+                base = (a + off - 4) // 8
+                dst.extend(range(base, base + len(s)))
+                src.extend(int(i) for i in s)
+        self.F = np.frombuffer(self.buf, dtype="<f8", offset=4, count=(len(self.buf) - 8) // 8)
+        self.I = np.frombuffer(self.buf, dtype="<i4")
+        self.dst, self.src = np.array(dst, dtype=np.intp), np.array(src, dtype=np.intp)
+        self.sec, self.nsec = np.array(sec, dtype=np.intp), np.array(nsec, dtype=np.intp)
+
+    def fill(self, flat: np.ndarray, sec: int, nsec: int) -> bytes:
+        self.F[self.dst] = flat[self.src]
+        self.I[self.sec] = sec
+        self.I[self.nsec] = nsec
+        return bytes(self.buf)
 
 
 # ----------------------------------------------------------------------------- writing
@@ -325,7 +388,6 @@ class McapRecorder:
         self.pause_s = float(pause_s)
         self.chunk_size = int(chunk_size)
         self._bridge = bridge
-        self._cols = list(bridge.qp.cols)
         self._stats = stats             # callable -> scheduler.CycleStats (loop timing), or None
         self._fail = fail
         kins = bridge.kins
@@ -365,6 +427,8 @@ class McapRecorder:
                           ch(f"/{m}/measured_cp", sch["geometry_msgs/msg/PointStamped"], pair=p)) for p, m in L.pairs]
         self._cycle_ch = ch("/teleop_bridge/cycle", cyc, pairs=json.dumps([p for p, _ in L.pairs]))
         self._dist_ch = ch("/teleop_bridge/constraints", con, rows=json.dumps(L.rows))
+        self._fixed_ch = [c for rc in self._robot_ch for c in rc] + [c for pc in self._pair_ch for c in pc] + \
+            [self._dist_ch]   # the order of layout.frame
         self._events_ch = LogChannel("/teleop_bridge/events", context=self.ctx)
         self._loop_ch = foxglove.Channel("/teleop_bridge/loop", schema=LOOP_SCHEMA, context=self.ctx)
         self.server = None
@@ -374,6 +438,10 @@ class McapRecorder:
         self._offset = (time.time() - bridge.now) if wall_offset_s is None else wall_offset_s
         self.tap = bridge.add_tap(slots=slots, every=1)
         self.reader = self.tap.reader()
+        r = self.reader.record          # take() fills this one record: its arrays, flattened
+        self._rec_arrays = [r.q_meas, r.q_cmd, r.qdot, r.t_d.reshape(-1), r.r_d.reshape(-1), r.force.reshape(-1),
+                            r.master_pos.reshape(-1), r.dist]
+        self._flat = np.zeros(self.layout.n_flat)
         self._events: collections.deque = collections.deque()
         self.events_capacity = 100_000
         self.files: list[pathlib.Path] = []
@@ -430,7 +498,7 @@ class McapRecorder:
     def _drain(self, limit: int | None = None) -> int:
         """Write up to ``limit`` cycle records and the queued events; the records written."""
         L = self.layout
-        cols = self._cols
+        frame, flat, fixed = L.frame, self._flat, self._fixed_ch
         done = 0
         for rec in self.reader.take(limit):
             done += 1
@@ -441,40 +509,12 @@ class McapRecorder:
                 self._next_part(rec.t)
             ns = self._ns(rec.t)
             sec, nsec = divmod(ns, 1_000_000_000)
-            for r, (mj, sj, dc) in enumerate(self._robot_ch):
-                s = cols[r]
-                m = L.measured[r]
-                m.set_stamp(sec, nsec)
-                m.views[0][:] = rec.q_meas[s]
-                mj.log(bytes(m.buf), ns)
-                m = L.setpoint[r]
-                m.set_stamp(sec, nsec)
-                m.views[0][:] = rec.q_cmd[s]
-                m.views[1][:] = rec.qdot[s]
-                sj.log(bytes(m.buf), ns)
-                m = L.desired[r]
-                m.set_stamp(sec, nsec)
-                v = m.views[0]
-                v[:3] = rec.t_d[r]
-                v[3:6] = rec.r_d[r, 1:]      # ROS order x, y, z, w
-                v[6] = rec.r_d[r, 0]
-                dc.log(bytes(m.buf), ns)
-            for p, (fc, mc) in enumerate(self._pair_ch):
-                m = L.force[p]
-                m.set_stamp(sec, nsec)
-                m.views[0][:3] = rec.force[p]
-                fc.log(bytes(m.buf), ns)
-                m = L.master_pos[p]
-                m.set_stamp(sec, nsec)
-                m.views[0][:] = rec.master_pos[p]
-                mc.log(bytes(m.buf), ns)
-            c = L.cycle
-            c.set_stamp(sec, nsec)
+            np.concatenate(self._rec_arrays, out=flat)
+            fb = frame.fill(flat, sec, nsec)
+            for ch, (a, b) in zip(fixed, frame.spans):
+                ch.log(fb[a:b], ns)
+            L.cycle.set_stamp(sec, nsec)
             self._cycle_ch.log(L.cycle_bytes(rec), ns)
-            d = L.dist
-            d.set_stamp(sec, nsec)
-            d.views[0][:] = rec.dist
-            self._dist_ch.log(bytes(d.buf), ns)
             self.records += 1
             if self._file.error is not None:
                 raise self._file.error
