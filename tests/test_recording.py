@@ -363,3 +363,72 @@ def test_run_record_to_an_unwritable_place_is_a_usage_error(tmp_path, capsys):
                  "--record", str(a_file / "r.mcap")]) == 2
     err = capsys.readouterr().err
     assert f"--record: {a_file} is a file, expected a folder for the file" in err and "Traceback" not in err
+
+
+def test_every_cdr_channel_decodes_by_its_own_schema_text_with_an_independent_parser(recorded):
+    """What Foxglove does with a ros2msg channel: parse the schema text (with its MSG:
+    dependencies) and decode each message by it. rosbags' parser and CDR deserializer, given only
+    the schema text of the file, read back the recorder's values (the custom Cycle and
+    Constraints messages too: one named field per pair state and per constraint row)."""
+    from mcap.reader import make_reader
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    res, path, _ = recorded
+    mem = res.bridge.recorder
+    seen = {}
+    with open(path, "rb") as f:
+        for schema, ch, m in make_reader(f).iter_messages():
+            if ch.message_encoding != "cdr":
+                continue
+            seen.setdefault(ch.topic, [schema, []])[1].append(m.data)
+    qp, kins, pairs = res.bridge.qp, res.bridge.kins, res.bridge.pairs
+    for topic, (schema, datas) in seen.items():
+        ts = get_typestore(Stores.EMPTY)
+        parts = schema.data.decode().split("=" * 80 + "\n")
+        types = get_types_from_msg(parts[0], schema.name)
+        for dep in parts[1:]:
+            head, _, body = dep.partition("\n")
+            name = head.removeprefix("MSG: ").strip()
+            types.update(get_types_from_msg(body, name.replace("/", "/msg/") if "/msg/" not in name else name))
+        ts.register(types)
+        for i in (0, 1, 500, len(datas) - 1):
+            msg = ts.deserialize_cdr(datas[i], schema.name)
+            _check_against_memory(topic, msg, mem, i, qp, kins, pairs)
+    assert len(seen) == 3 * len(kins) + 2 * len(pairs) + 2
+
+
+def _check_against_memory(topic, msg, mem, i, qp, kins, pairs):
+    def eq(a, b):
+        return np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float), equal_nan=True)
+
+    for r, k in enumerate(kins):
+        s = qp.cols[r]
+        if topic == f"/{k.name}/measured_js":
+            assert eq(msg.position, mem.q_meas[i, s]) and list(msg.name) == list(k.model.names)[1:]
+            return
+        if topic == f"/{k.name}/setpoint_js":
+            assert eq(msg.position, mem.q_cmd[i, s]) and eq(msg.velocity, mem.qdot[i, s])
+            return
+        if topic == f"/{k.name}/desired_cp":
+            p, o = msg.pose.position, msg.pose.orientation
+            assert eq([p.x, p.y, p.z], mem.t_d[i, r]) and eq([o.w, o.x, o.y, o.z], mem.r_d[i, r])
+            return
+    for p, pr in enumerate(pairs):
+        if topic == f"/{pr.master.name}/servo_cf":
+            f = msg.wrench.force
+            assert eq([f.x, f.y, f.z], mem.force[i, p])
+            return
+        if topic == f"/{pr.master.name}/measured_cp":
+            assert eq([msg.point.x, msg.point.y, msg.point.z], mem.master_pos[i, p])
+            return
+    if topic == "/teleop_bridge/cycle":
+        assert msg.t == mem.t[i] and msg.qp_step_us == mem.step_us[i] and msg.qp_ok == mem.qp_ok[i]
+        states = [getattr(msg, f) for f in vars(msg) if f.endswith("_state")]
+        assert states == list(mem.state[i]) and (msg.qp_solver == "daqp") == mem.qp_daqp[i]
+        return
+    if topic == "/teleop_bridge/constraints":
+        from bridge.recording import field_names
+
+        assert eq([getattr(msg, f) for f in field_names(qp.names)], mem.dist[i])
+        return
+    raise AssertionError(f"unexpected channel {topic}")
