@@ -256,6 +256,7 @@ def _run(args) -> int:
 
     from .event_file import EventFileWriter
     from .plots import plot_run
+    from .recording import RecordingError
     from .runtime import SignalStop
     from .scenario_run import run_workcell, summary_table
 
@@ -270,10 +271,8 @@ def _run(args) -> int:
         try:
             res = run_workcell(wc, progress=None if args.quiet else _progress_printer(), on_event=writer.put,
                                stop=stop, record=record)
-        except _recording_start_errors() as exc:
-            writer.close()
-            print(f"teleop-bridge: {'--foxglove' if record and record.foxglove_port and 'port' in str(exc).lower() else '--record'}: "
-                  f"cannot start recording: {exc}", file=sys.stderr)
+        except RecordingError as exc:   # raised before the loop starts: nothing ran
+            print(f"teleop-bridge: recording: {exc}", file=sys.stderr)
             return EXIT_USAGE
         finally:
             writer_done = writer.close()
@@ -318,12 +317,6 @@ def _run(args) -> int:
                   file=sys.stderr)
             return EXIT_FAULT
     return EXIT_OK
-
-
-def _recording_start_errors():
-    from .recording import RecordingError
-
-    return (OSError, RuntimeError, RecordingError)
 
 
 def _record_options(args, wc, out_dir: pathlib.Path, stamp: str, name: str):

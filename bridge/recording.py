@@ -433,8 +433,11 @@ class McapRecorder:
         self._loop_ch = foxglove.Channel("/teleop_bridge/loop", schema=LOOP_SCHEMA, context=self.ctx)
         self.server = None
         if foxglove_port is not None:
-            self.server = foxglove.start_server(name=f"teleop-bridge {self._meta.get('name', '')}".strip(),
-                                                host=foxglove_host, port=int(foxglove_port), context=self.ctx)
+            try:
+                self.server = foxglove.start_server(name=f"teleop-bridge {self._meta.get('name', '')}".strip(),
+                                                    host=foxglove_host, port=int(foxglove_port), context=self.ctx)
+            except Exception as exc:   # the port is taken, not permitted, ...
+                raise RecordingError(f"cannot serve Foxglove on {foxglove_host}:{foxglove_port}: {exc}") from None
         self._offset = (time.time() - bridge.now) if wall_offset_s is None else wall_offset_s
         self.tap = bridge.add_tap(slots=slots, every=1)
         self.reader = self.tap.reader()
@@ -458,7 +461,13 @@ class McapRecorder:
         self._stop = threading.Event()
         self._closing = threading.Lock()
         self._closed = False
-        self._open_part()            # the first file opens now: a path that cannot be written fails here
+        try:
+            self._open_part()        # the first file opens now: a path that cannot be written fails here
+        except Exception as exc:
+            if self.server is not None:
+                self.server.stop()
+            raise RecordingError(f"cannot write {self.files[-1] if self.files else self.path}: "
+                                 f"{_describe(exc)}") from None
         bridge.log.add_sink(self.put_event)
         self._thread = threading.Thread(target=self._run, name="mcap recorder", daemon=True)
         self._thread.start()

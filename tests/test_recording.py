@@ -432,3 +432,18 @@ def _check_against_memory(topic, msg, mem, i, qp, kins, pairs):
         assert eq([getattr(msg, f) for f in field_names(qp.names)], mem.dist[i])
         return
     raise AssertionError(f"unexpected channel {topic}")
+
+
+def test_run_with_a_foxglove_port_already_taken_is_a_usage_error_before_the_run(tmp_path, capsys):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    port = s.getsockname()[1]
+    try:
+        assert main(["run", "--duration", "0.1", "--quiet", "--out", str(tmp_path / "o"),
+                     "--foxglove", str(port)]) == 2
+    finally:
+        s.close()
+    err = capsys.readouterr().err
+    assert f"teleop-bridge: recording: cannot serve Foxglove on 127.0.0.1:{port}:" in err and "Traceback" not in err
+    assert not list((tmp_path / "o").glob("*/summary.json"))   # nothing ran
