@@ -26,6 +26,12 @@ clock at the start); ``Cycle.t`` keeps the bridge clock itself as float64. Each 
 effective workcell (attachment ``workcell.json`` and metadata ``teleop_bridge``), so a plot needs
 nothing else. Split files are ``STEM-0000.mcap``, ``STEM-0001.mcap``, ... each complete on its own.
 
+Only the writer thread logs on the channels while a file is open (``__init__`` opens the first
+one and ``close`` finishes the last, when that thread is not running): the SDK holds its writer's
+lock while it calls the file's ``write``, which needs the GIL, so a second Python thread logging
+at that moment would deadlock with it (seen when a test made the loop thread log too). A file
+left without its footer (the process killed) is refused by ``read`` as truncated.
+
 Why CDR and not foxglove-sdk's protobuf message classes: building a ``foxglove.JointStates`` for
 7 joints costs about 14 us and a JSON encoding of 30 distances about 45 us, and the writer thread
 competes with the loop for the GIL; the fixed-layout CDR encoders here write the numbers into a
