@@ -447,3 +447,12 @@ def test_run_with_a_foxglove_port_already_taken_is_a_usage_error_before_the_run(
     err = capsys.readouterr().err
     assert f"teleop-bridge: recording: cannot serve Foxglove on 127.0.0.1:{port}:" in err and "Traceback" not in err
     assert not list((tmp_path / "o").glob("*/summary.json"))   # nothing ran
+
+
+def test_the_infant_figures_from_a_recording_are_those_of_the_run(tmp_path):
+    """Fig. 6 and Fig. 7 (entry spheres, cuboid walls) go through the same data path."""
+    res, path = _run(tmp_path, name="infant-peg-transfer")
+    a = plot(PlotData.of_run(res), tmp_path / "mem")
+    b = plot(PlotData.of_recording(read(path)), tmp_path / "mcap")
+    assert [p.name for p in b] == ["fig6_entry_sphere.png", "fig7_cuboid_walls.png"]
+    assert [x.read_bytes() for x in a] == [y.read_bytes() for y in b]
