@@ -96,9 +96,11 @@ LOOP_SCHEMA = {"title": "teleop_bridge.LoopTiming", "type": "object", "propertie
 
 
 def field_names(names: list[str]) -> list[str]:
-    """ROS field names (lower case, digits, _; starting with a letter), unique, for ``names``."""
+    """ROS field names (lower case, digits, _; starting with a letter), unique, for ``names``
+    (a cuboid's walls ``right/cuboid/+x`` and ``-x`` become ``right_cuboid_plus_x``, ``..._minus_x``)."""
     out, seen = [], set()
     for n in names:
+        n = n.replace("+", "_plus_").replace("-", "_minus_")
         f = re.sub(r"[^a-z0-9]+", "_", n.lower()).strip("_") or "row"
         if not f[0].isalpha():
             f = "r_" + f
@@ -112,8 +114,9 @@ def field_names(names: list[str]) -> list[str]:
 
 
 class _Cdr:
-    """A CDR message of fixed layout, built once; ``f64(n)`` reserves n float64s and returns a
-    writable view of them in the message buffer, ``stamp`` is written in place per message."""
+    """A CDR message of fixed layout, built once: ``f64(n)`` reserves n float64s (after ``done``,
+    ``views[i]`` is a writable view of the i-th such block in ``buf``); ``set_stamp`` writes the
+    header's stamp in place."""
 
     def __init__(self):
         self.buf = bytearray(b"\x00\x01\x00\x00")
