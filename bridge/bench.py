@@ -169,7 +169,8 @@ def record(seconds: float = 5.0, rounds: int = 3, period_s: float = 0.001) -> di
                 rec = None
                 if mode == "on":
                     rec = McapRecorder(bridge, pathlib.Path(tmp) / f"r{i}.mcap",
-                                       stats=lambda runner=runner: runner.scheduler.stats)
+                                       stats=lambda runner=runner: runner.scheduler.stats,
+                                       clock_now=runner.clock.now)
                 try:
                     stats = runner.run(seconds)
                 finally:

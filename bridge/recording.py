@@ -379,7 +379,7 @@ class McapRecorder:
                  split_s: float | None = None, foxglove_port: int | None = None, foxglove_host: str = "127.0.0.1",
                  stats=None, slots: int = 4096, interval_s: float = 0.02,
                  burst: int = 2, pause_s: float = 2e-4, chunk_size: int = 256 * 1024,
-                 fail=None, wall_offset_s: float | None = None):
+                 fail=None, clock_now=None, wall_offset_s: float | None = None):
         import logging
 
         import foxglove
@@ -447,7 +447,10 @@ class McapRecorder:
                                                     host=foxglove_host, port=int(foxglove_port), context=self.ctx)
             except Exception as exc:   # the port is taken, not permitted, ...
                 raise RecordingError(f"cannot serve Foxglove on {foxglove_host}:{foxglove_port}: {exc}") from None
-        self._offset = (time.time() - bridge.now) if wall_offset_s is None else wall_offset_s
+        # log times: the bridge clock (simulated, or CLOCK_MONOTONIC) mapped onto the wall clock
+        if wall_offset_s is None:
+            wall_offset_s = time.time() - (clock_now() if clock_now is not None else bridge.now)
+        self._offset = wall_offset_s
         self.tap = bridge.add_tap(slots=slots, every=1)
         self.reader = self.tap.reader()
         r = self.reader.record          # take() fills this one record: its arrays, flattened

@@ -63,7 +63,7 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, record
         meta = {**scn.scene.meta, **scn.meta, "scenario": scn.name, "beta": float(scn.scene.config.beta)}
         recorder = McapRecorder(bridge, record.path, workcell=wc, meta=meta, split_bytes=record.split_bytes,
                                 split_s=record.split_s, foxglove_port=record.foxglove_port,
-                                stats=lambda: runner.scheduler.stats)
+                                stats=lambda: runner.scheduler.stats, clock_now=clock.now)
     if stop is not None:
         stop.attach([pr.master for pr in bridge.pairs], clock.now, lambda: bridge.heartbeat)
     # the scripts start at t0; start the loop there too so operator time and run time agree

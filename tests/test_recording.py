@@ -456,3 +456,28 @@ def test_the_infant_figures_from_a_recording_are_those_of_the_run(tmp_path):
     b = plot(PlotData.of_recording(read(path)), tmp_path / "mcap")
     assert [p.name for p in b] == ["fig6_entry_sphere.png", "fig7_cuboid_walls.png"]
     assert [x.read_bytes() for x in a] == [y.read_bytes() for y in b]
+
+
+def test_log_times_are_wall_clock_times_on_the_real_clock(tmp_path):
+    """A real-clock run (CLOCK_MONOTONIC inside the bridge) is stamped with the wall clock, so
+    Foxglove shows when it happened; 50 cycles at 1 kHz, 1 ms apart."""
+    import time
+
+    from mcap.reader import make_reader
+
+    from bridge.bench import _mock_loop
+    from bridge.realtime import RealtimeSettings
+
+    bridge, runner = _mock_loop(0.001, RealtimeSettings(freeze_gc=True))
+    t0 = time.time()
+    rec = McapRecorder(bridge, tmp_path / "rt.mcap", clock_now=runner.clock.now)
+    try:
+        runner.run(0.05)
+    finally:
+        rec.close()
+    t1 = time.time()
+    with open(tmp_path / "rt.mcap", "rb") as f:
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=["/teleop_bridge/cycle"])]
+    assert len(times) >= 10
+    assert t0 * 1e9 <= times[0] <= times[-1] <= t1 * 1e9
+    assert np.median(np.diff(times)) == pytest.approx(1e6, rel=0.2)
