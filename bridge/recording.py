@@ -373,7 +373,13 @@ class McapRecorder:
     Create it before ``Runner.run`` (it adds a tap and an event sink, and its thread must not
     inherit the loop's real-time settings). ``close()`` writes what is left and finishes the file;
     it may be called from any thread, more than once, and returns at once if a close is already
-    under way (the shutdown path). ``status()`` says what was written."""
+    under way (the shutdown path). ``status()`` says what was written.
+
+    ``clock_now``: the run's clock (``Runner.clock.now``), to map the bridge's time onto the wall
+    clock for the log times; ``stats``: a callable giving the scheduler's ``CycleStats`` (the
+    loop-timing channel); ``split_bytes`` / ``split_s``: start a new file past that size (bytes
+    on disk, compressed, so in steps of a chunk) or that much run time; ``fail``: tests only, a
+    ``fail(bytes_written, n)`` that returns an OSError to raise from the file's next write."""
 
     def __init__(self, bridge, path, *, workcell=None, meta: dict | None = None, split_bytes: int | None = None,
                  split_s: float | None = None, foxglove_port: int | None = None, foxglove_host: str = "127.0.0.1",
