@@ -394,13 +394,15 @@ class RecordingSection(Strict):
     """MCAP recording of every run (``teleop-bridge run --record FILE`` turns it on for one run and
     names the file). Relative paths are taken from the folder of the workcell file."""
 
-    enabled: bool = False
-    path: Annotated[str, Field(min_length=1, description="the recording's file (.mcap)")] | None = None
-    dir: Annotated[str, Field(min_length=1, description="folder for recordings named TIME-WORKCELL.mcap "
-                                                        "(default: the run folder)")] | None = None
-    split_size_mb: Annotated[float, Field(gt=0.0, le=1e6, description="MB; start a new file past this size")] | None = None
-    split_duration_s: Annotated[float, Field(gt=0.0, le=DURATION_MAX_S,
-                                             description="s of run time; start a new file after this long")] | None = None
+    enabled: Annotated[bool, Field(description="record every run")] = False
+    path: Annotated[Annotated[str, Field(min_length=1)] | None,
+                    Field(description="the recording's file (.mcap)")] = None
+    dir: Annotated[Annotated[str, Field(min_length=1)] | None,
+                   Field(description="folder for one TIME-WORKCELL.mcap per run (default: the run folder)")] = None
+    split_size_mb: Annotated[Annotated[float, Field(gt=0.0, le=1e6)] | None,
+                             Field(description="MB on disk; a new file past this size")] = None
+    split_duration_s: Annotated[Annotated[float, Field(gt=0.0, le=DURATION_MAX_S)] | None,
+                                Field(description="s of run time; a new file after this long")] = None
 
     @model_validator(mode="after")
     def _one_place(self):
