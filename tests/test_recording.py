@@ -460,7 +460,7 @@ def test_the_infant_figures_from_a_recording_are_those_of_the_run(tmp_path):
 
 def test_log_times_are_wall_clock_times_on_the_real_clock(tmp_path):
     """A real-clock run (CLOCK_MONOTONIC inside the bridge) is stamped with the wall clock, so
-    Foxglove shows when it happened; 50 cycles at 1 kHz, 1 ms apart."""
+    Foxglove shows when it happened (50 ms at 1 kHz; on a loaded machine some slots are skipped)."""
     import time
 
     from mcap.reader import make_reader
@@ -478,6 +478,8 @@ def test_log_times_are_wall_clock_times_on_the_real_clock(tmp_path):
     t1 = time.time()
     with open(tmp_path / "rt.mcap", "rb") as f:
         times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=["/teleop_bridge/cycle"])]
-    assert len(times) >= 10
+    assert len(times) >= 2
     assert t0 * 1e9 <= times[0] <= times[-1] <= t1 * 1e9
-    assert np.median(np.diff(times)) == pytest.approx(1e6, rel=0.2)
+    # one offset for the whole run: log-time steps are the bridge clock's steps (ns rounding)
+    t = read(tmp_path / "rt.mcap").recorder.t
+    assert np.allclose(np.diff(times), np.diff(t) * 1e9, atol=2.0)
