@@ -456,7 +456,7 @@ class McapRecorder:
         # log times: the bridge clock (simulated, or CLOCK_MONOTONIC) mapped onto the wall clock
         if wall_offset_s is None:
             wall_offset_s = time.time() - (clock_now() if clock_now is not None else bridge.now)
-        self._offset = wall_offset_s
+        self._offset_ns = int(round(wall_offset_s * 1e9))
         self.tap = bridge.add_tap(slots=slots, every=1)
         self.reader = self.tap.reader()
         r = self.reader.record          # take() fills this one record: its arrays, flattened
@@ -577,7 +577,8 @@ class McapRecorder:
         self._loop_ch.log(s, log_time=ns)
 
     def _ns(self, t: float) -> int:
-        return int(round((t + self._offset) * 1e9))
+        # integer offset: (t + offset) as one float64 of ~1.8e9 s would keep only 0.24 us steps
+        return self._offset_ns + int(round(t * 1e9))
 
     def _open_part(self) -> None:
         import foxglove
