@@ -3,7 +3,7 @@
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
                     [--record FILE.mcap] [--foxglove PORT]
-  teleop-bridge plot FILE.mcap|DIR ... [--out DIR]   (the scenario plots from a recording)
+  teleop-bridge plot FILE.mcap|DIR ... [--out DIR] [--salvage]   (the scenario plots from a recording)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge bench controller|loop|record|soak|zenoh
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--rate HZ] [--ros-period S] [--duration S]
@@ -347,10 +347,12 @@ def _plot(args) -> int:
     from .recording import RecordingError, read
 
     try:
-        rec = read(args.files)
+        rec = read(args.files, salvage=args.salvage)
     except RecordingError as exc:
         print(f"teleop-bridge: plot: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    for note in rec.notes:
+        print(f"teleop-bridge: plot: {note}", file=sys.stderr)
     try:
         out = _writable_dir("--out", args.out)
     except UsageError as exc:
@@ -578,6 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("files", nargs="+", metavar="FILE.mcap",
                     help="a recording, a part of a split one (its other parts are found), or a folder")
     pl.add_argument("--out", default=".", help="folder for the PNGs (default: the current folder)")
+    pl.add_argument("--salvage", action="store_true",
+                    help="read a file that was never closed (killed process, full disk) up to the damage")
     pl.set_defaults(func=_plot)
     c = sub.add_parser("check-config", help="validate a configuration file")
     c.add_argument("file")

@@ -701,6 +701,7 @@ class Recording:
         self.name = (meta.get("scenario") or (workcell.name if workcell is not None else None) or "workcell")
         self._scene = None
         self._qp = None
+        self.notes: list[str] = []     # what salvage had to leave out
 
     @property
     def scene(self):
@@ -739,13 +740,28 @@ def _summary_meta(reader, path) -> dict:
     raise RecordingError(f"{path}: not a teleop-bridge recording (no '{META_NAME}' metadata)")
 
 
-def read(paths) -> Recording:
+_READ_ERRORS = (OSError, ValueError, EOFError, struct.error, KeyError, IndexError)
+
+
+def _stream(f: pathlib.Path):
+    """The records of ``f`` in file order (the stream reader raises at the first damage)."""
+    from mcap.stream_reader import StreamReader
+
+    with open(f, "rb") as fh:
+        yield from StreamReader(fh, emit_chunks=False).records
+
+
+def read(paths, salvage: bool = False) -> Recording:
     """Read one recording: a file, a part of a split recording (its sibling parts with the same
     recording id are read too), several parts, or a folder of parts. ``RecordingError`` for a
-    missing, truncated or foreign file."""
+    missing, truncated or foreign file. ``salvage``: a file without its footer (the process was
+    killed, the disk filled up) is read in file order up to the damage instead, the cycles that
+    were written whole are kept, and ``Recording.notes`` says so."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
+    from mcap.records import Channel as ChannelRecord, Message as MessageRecord, Metadata as MetadataRecord
 
+    errors = (McapError,) + _READ_ERRORS
     if isinstance(paths, (str, pathlib.Path)):
         paths = [paths]
     files: list[pathlib.Path] = []
@@ -758,7 +774,7 @@ def read(paths) -> Recording:
             files += [q for q in _parts_of(p) if q not in files]
     if not files:
         raise RecordingError(f"{', '.join(map(str, paths))}: no .mcap files")
-    parts = []
+    parts, damaged, notes = [], set(), []
     for f in files:
         try:
             with open(f, "rb") as fh:
@@ -766,12 +782,29 @@ def read(paths) -> Recording:
                     raise RecordingError(f"{f}: not an MCAP file (it does not start with the MCAP magic bytes)")
                 fh.seek(0)
                 r = make_reader(fh)
+                if r.get_summary() is None:
+                    raise EOFError("no summary section")
                 meta = _summary_meta(r, f)
                 parts.append((f, meta))
         except RecordingError:
             raise
-        except (McapError, OSError, ValueError, EOFError, struct.error, KeyError) as exc:
-            raise RecordingError(f"{f}: truncated or corrupt MCAP file ({_describe(exc)})") from None
+        except errors as exc:
+            if not salvage:
+                raise RecordingError(f"{f}: truncated or corrupt MCAP file ({_describe(exc)}); "
+                                     f"--salvage reads what it holds") from None
+            meta = None
+            try:
+                for rec in _stream(f):
+                    if isinstance(rec, MetadataRecord) and rec.name == META_NAME:
+                        meta = dict(rec.metadata)
+                        break
+            except errors:
+                pass
+            if meta is None:
+                raise RecordingError(f"{f}: truncated or corrupt MCAP file, and no '{META_NAME}' metadata before "
+                                     f"the damage ({_describe(exc)})") from None
+            damaged.add(f)
+            parts.append((f, meta))
     ids = {m.get("recording_id") for _, m in parts}
     if len(ids) > 1:
         first = parts[0][1].get("recording_id")
@@ -804,16 +837,30 @@ def read(paths) -> Recording:
     R, P, m = len(robots), len(pairs), len(rows)
 
     def messages(topics):
+        """(topic, message) of every part for ``topics``; a damaged part in file order."""
+        wanted = set(topics)
         for f, _ in parts:
+            if f in damaged:
+                chans = {}
+                try:
+                    for rec in _stream(f):
+                        if isinstance(rec, ChannelRecord):
+                            chans[rec.id] = rec.topic
+                        elif isinstance(rec, MessageRecord) and chans.get(rec.channel_id) in wanted:
+                            yield chans[rec.channel_id], rec
+                except errors:
+                    pass
+                continue
             try:
                 with open(f, "rb") as fh:
-                    yield from make_reader(fh).iter_messages(topics=topics)
-            except (McapError, OSError, ValueError, EOFError, struct.error, KeyError) as exc:
+                    for _, ch, msg in make_reader(fh).iter_messages(topics=topics):
+                        yield ch.topic, msg
+            except errors as exc:
                 raise RecordingError(f"{f}: truncated or corrupt MCAP file ({_describe(exc)})") from None
 
     # first pass: the cycles (their log times index every other channel)
     times, cyc = [], []
-    for _, _, msg in messages(["/teleop_bridge/cycle"]):
+    for _, msg in messages(["/teleop_bridge/cycle"]):
         times.append(msg.log_time)
         cyc.append(msg.data)
     every = decimation(len(times))
@@ -834,20 +881,33 @@ def read(paths) -> Recording:
         topics[f"/{master}/measured_cp"] = ("master_pos", p)
     topics["/teleop_bridge/constraints"] = ("dist", 0)
     events = []
-    for _, ch, msg in messages(list(topics) + ["/teleop_bridge/events"]):
-        if ch.topic == "/teleop_bridge/events":
+    filled = np.zeros(len(ts), dtype=np.int32)   # per-cycle messages found for each kept cycle
+    for topic, msg in messages(list(topics) + ["/teleop_bridge/events"]):
+        if topic == "/teleop_bridge/events":
             events.append(_decode_log(msg.data))
             continue
         i = int(np.searchsorted(ts, msg.log_time))
         if i >= len(ts) or ts[i] != msg.log_time:
             continue    # a decimated cycle, or one whose cycle message was not written
-        kind, k = topics[ch.topic]
+        kind, k = topics[topic]
         try:
             _decode_into(kind, k, msg.data, rec, i, cols, m)
         except (struct.error, ValueError, IndexError) as exc:
-            raise RecordingError(f"{ch.topic}: a message that is not what the schema says ({exc})") from None
-    return Recording([f for f, _ in parts], {**run_meta, "d_safe": json.loads(meta0.get("d_safe", "[]"))},
-                     wc, rec, events, pairs, robots, rows)
+            raise RecordingError(f"{topic}: a message that is not what the schema says ({exc})") from None
+        filled[i] += 1
+    notes = []
+    if damaged:
+        # keep the cycles written whole: those before the first with a message missing
+        short = np.flatnonzero(filled < len(topics))
+        keep_n = int(short[0]) if short.size else len(ts)
+        notes.append(f"{', '.join(map(str, sorted(damaged)))}: no MCAP footer (not closed: a killed process "
+                     f"or a full disk); read in file order up to the damage: {keep_n} whole cycles"
+                     + (f", {len(ts) - keep_n} incomplete dropped" if keep_n < len(ts) else ""))
+        rec.n = keep_n
+    out = Recording([f for f, _ in parts], {**run_meta, "d_safe": json.loads(meta0.get("d_safe", "[]"))},
+                    wc, rec, events, pairs, robots, rows)
+    out.notes = notes
+    return out
 
 
 def _f64(data: bytes, off: int, n: int) -> tuple[np.ndarray, int]:

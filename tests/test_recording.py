@@ -483,3 +483,42 @@ def test_log_times_are_wall_clock_times_on_the_real_clock(tmp_path):
     # one offset for the whole run: log-time steps are the bridge clock's steps (ns rounding)
     t = read(tmp_path / "rt.mcap").recorder.t
     assert np.allclose(np.diff(times), np.diff(t) * 1e9, atol=2.0)
+
+
+def _same_prefix(mem, got):
+    n = got.n
+    assert 0 < n <= mem.n
+    for k in ARRAYS:
+        a, b = getattr(mem, k)[:n], getattr(got, k)[:n]
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), k
+
+
+def test_salvage_reads_the_whole_cycles_of_a_file_that_was_never_closed(recorded, tmp_path, capsys):
+    """A recording cut in half (what a killed process leaves): refused by default, read by
+    ``--salvage`` up to the damage, every cycle it keeps equal to the run's, and said so."""
+    res, path, _ = recorded
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) // 2])
+    with pytest.raises(RecordingError, match="--salvage reads what it holds"):
+        read(cut)
+    got = read(cut, salvage=True)
+    _same_prefix(res.bridge.recorder, got.recorder)
+    assert 100 < got.recorder.n < 1000
+    assert len(got.notes) == 1 and "no MCAP footer" in got.notes[0] and f"{got.recorder.n} whole cycles" in got.notes[0]
+    assert main(["plot", "--salvage", str(cut), "--out", str(tmp_path / "p")]) == 0
+    cap = capsys.readouterr()
+    assert cap.err.count("\n") == 1 and "teleop-bridge: plot: " in cap.err and "no MCAP footer" in cap.err
+    assert f"{got.recorder.n} cycles" in cap.out and len(list((tmp_path / "p").glob("*.png"))) == 2
+
+
+def test_salvage_reads_what_a_full_disk_let_through(tmp_path, monkeypatch):
+    import bridge.recording as R
+
+    init = R.McapRecorder.__init__
+    full = lambda n, k: OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) if n + k > 300_000 else None  # noqa: E731
+    monkeypatch.setattr(R.McapRecorder, "__init__", lambda self, *a, **k: init(self, *a, fail=full, **k))
+    res, path = _run(tmp_path)
+    got = read(path, salvage=True)
+    _same_prefix(res.bridge.recorder, got.recorder)
+    assert got.recorder.n <= res.summary["recording"]["records"]
