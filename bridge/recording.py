@@ -540,7 +540,7 @@ class McapRecorder:
             fb = frame.fill(flat, sec, nsec)
             for ch, (a, b) in zip(fixed, frame.spans):
                 ch.log(fb[a:b], ns)
-            L.cycle.set_stamp(sec, nsec)
+            L.cycle.set_stamp(sec, nsec)     # last: a reader that finds it has the cycle's others (salvage)
             self._cycle_ch.log(L.cycle_bytes(rec), ns)
             self.records += 1
             if self._file.error is not None:
@@ -881,7 +881,6 @@ def read(paths, salvage: bool = False) -> Recording:
         topics[f"/{master}/measured_cp"] = ("master_pos", p)
     topics["/teleop_bridge/constraints"] = ("dist", 0)
     events = []
-    filled = np.zeros(len(ts), dtype=np.int32)   # per-cycle messages found for each kept cycle
     for topic, msg in messages(list(topics) + ["/teleop_bridge/events"]):
         if topic == "/teleop_bridge/events":
             events.append(_decode_log(msg.data))
@@ -894,16 +893,10 @@ def read(paths, salvage: bool = False) -> Recording:
             _decode_into(kind, k, msg.data, rec, i, cols, m)
         except (struct.error, ValueError, IndexError) as exc:
             raise RecordingError(f"{topic}: a message that is not what the schema says ({exc})") from None
-        filled[i] += 1
-    notes = []
-    if damaged:
-        # keep the cycles written whole: those before the first with a message missing
-        short = np.flatnonzero(filled < len(topics))
-        keep_n = int(short[0]) if short.size else len(ts)
-        notes.append(f"{', '.join(map(str, sorted(damaged)))}: no MCAP footer (not closed: a killed process "
-                     f"or a full disk); read in file order up to the damage: {keep_n} whole cycles"
-                     + (f", {len(ts) - keep_n} incomplete dropped" if keep_n < len(ts) else ""))
-        rec.n = keep_n
+    # a damaged file keeps whole cycles only: the writer logs a cycle's message on
+    # /teleop_bridge/cycle after all its others, and the stream reader stops at the first damage
+    notes = [f"{', '.join(map(str, sorted(damaged)))}: no MCAP footer (not closed: a killed process or a full "
+             f"disk); read in file order up to the damage: {len(ts)} whole cycles"] if damaged else []
     out = Recording([f for f, _ in parts], {**run_meta, "d_safe": json.loads(meta0.get("d_safe", "[]"))},
                     wc, rec, events, pairs, robots, rows)
     out.notes = notes
