@@ -5,6 +5,7 @@ import collections
 import ctypes
 import gc
 import math
+import pathlib
 import sys
 import time
 from dataclasses import replace
@@ -179,6 +180,18 @@ def _mock_infant_bridge(clock, period_s: float):
     return Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=period_s))
 
 
+def _mock_loop(period_s: float, rt):
+    """The infant controller with mock devices on the real clock (``bench loop``, ``bench record``)."""
+    from .clock import RealClock
+    from .runtime import LoopConfig, Runner
+
+    clock = RealClock()
+    bridge = _mock_infant_bridge(clock, period_s)
+    runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
+                                       simulated=False), clock)
+    return bridge, runner
+
+
 def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False, rounds: int = 1,
          switch_interval: float | None = None, modes: tuple[str, ...] | None = None,
          align: bool = True) -> dict:
@@ -195,9 +208,7 @@ def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False
     publisher's GIL-holding pieces of work (those wake-ups waited for it; load-independent).
     ``switch_interval``: ``sys.setswitchinterval`` for the bench (restored after); ``align``
     False: the publisher does not wait for the loop's idle window (``MonitorPublisher``)."""
-    from .clock import RealClock
     from .realtime import RealtimeSettings, fifo_permitted
-    from .runtime import LoopConfig, Runner
 
     runs = {"default": RealtimeSettings(freeze_gc=True)}
     if fifo_permitted():
@@ -218,10 +229,7 @@ def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False
                     order = order[::-1]
                 for tel in order:
                     key = label + ("+telemetry" if tel else "")
-                    clock = RealClock()
-                    bridge = _mock_infant_bridge(clock, period_s)
-                    runner = Runner(bridge, LoopConfig(period_s=period_s, overrun_fault_count=1_000_000, realtime=rt,
-                                                       simulated=False), clock)
+                    bridge, runner = _mock_loop(period_s, rt)
                     pub = sink.publisher(bridge, runner, align) if tel else None
                     try:
                         stats = runner.run(seconds)
@@ -327,6 +335,55 @@ class _TelemetrySink:
     def close(self):
         self.sub.undeclare()
         self.z.close()
+
+
+def record(seconds: float = 5.0, rounds: int = 3, period_s: float = 0.001) -> dict:
+    """What MCAP recording costs the loop: the ``bench loop`` set-up (real clock, 1 kHz, no
+    real-time privileges, gc frozen) run ``rounds`` times without and with a ``McapRecorder``,
+    alternating (off, on, off, on, ...) so that a changing machine load hits both alike. Reports
+    lateness (wake time minus deadline) and the publish phase per mode over all its cycles, and
+    the recorder's counts (records, missed, bytes, the writer thread's CPU time per record)."""
+    import tempfile
+
+    from .realtime import RealtimeSettings
+    from .recording import McapRecorder
+
+    lat = {"off": [], "on": []}
+    pub = {"off": [], "on": []}
+    info = []
+    with tempfile.TemporaryDirectory(prefix="bench-record-") as tmp:
+        for i in range(int(rounds)):
+            for mode in ("off", "on"):
+                bridge, runner = _mock_loop(period_s, RealtimeSettings(freeze_gc=True))
+                rec = None
+                if mode == "on":
+                    rec = McapRecorder(bridge, pathlib.Path(tmp) / f"r{i}.mcap",
+                                       stats=lambda runner=runner: runner.scheduler.stats,
+                                       clock_now=runner.clock.now)
+                try:
+                    stats = runner.run(seconds)
+                finally:
+                    if rec is not None:
+                        rec.close()
+                smp = stats.samples()
+                lat[mode].append(smp["lateness_ns"] / 1e3)
+                pub[mode].append(smp["publish"][smp["publish"] >= 0] / 1e3)
+                if rec is not None:
+                    st = rec.status()
+                    info.append({"records": st["records"], "missed": st["missed"], "bytes": st["bytes"],
+                                 "writer_cpu_us_per_record": round(rec.cpu_s / max(1, st["records"]) * 1e6, 1),
+                                 "error": st["error"]})
+
+    def pct(x):
+        x = np.concatenate(x)
+        return {"cycles": int(x.size), "median": round(float(np.median(x)), 1),
+                "p99": round(float(np.percentile(x, 99)), 1), "p99.9": round(float(np.percentile(x, 99.9)), 1),
+                "max": round(float(x.max()), 1)}
+
+    return {"seconds_per_run": seconds, "rounds": rounds, "period_s": period_s,
+            "lateness_us": {m: pct(v) for m, v in lat.items()},
+            "publish_phase_us": {m: pct(v) for m, v in pub.items()},
+            "recorder": info, "switch_interval_s": sys.getswitchinterval()}
 
 
 # ----------------------------------------------------------------------------- soak

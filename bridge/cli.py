@@ -2,13 +2,15 @@
 
   teleop-bridge run [--config FILE | --scenario NAME] [--beta B] [--duration S] [--realtime]
                     [--summary FILE.json] [--plots DIR] [--out DIR] [--quiet]
+                    [--record FILE.mcap] [--foxglove PORT]
   teleop-bridge serve --config FILE [--out DIR] [--log-format text|json] [--console]
                       (the systemd service: real clock, until signalled, starts DISABLED)
   teleop-bridge operator enable|disable --name NAME --as OPERATOR [--connect ENDPOINT]
                       [--zenoh-config FILE] [--reason TEXT]   (ask a serving bridge, over zenoh)
+  teleop-bridge plot FILE.mcap|DIR ... [--out DIR] [--salvage]   (the scenario plots from a recording)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
   teleop-bridge monitor [--connect ENDPOINT] [--zenoh-config FILE] [NAME...]   (live view; Ctrl-C quits)
-  teleop-bridge bench controller|loop|soak|zenoh|can|gil [--driver mock|crtk_zenoh|can402]
+  teleop-bridge bench controller|loop|record|soak|zenoh|can|gil [--driver mock|crtk_zenoh|can402]
                       [loop: --telemetry --rounds N --switch-interval S]
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--zenoh-config FILE] [--rate HZ] [--ros-period S] [--duration S]
                          [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
@@ -111,6 +113,17 @@ def _float_arg(doc: str, not_a_number: str, out_of_range: str, ok):
 
 _heartbeat_arg = _float_arg("a watchdog in ms, in [5, 1000]", "expected milliseconds in [5, 1000]",
                             "expected milliseconds in [5, 1000]", lambda v: 5.0 <= v <= 1000.0)
+
+
+def _port_arg(text: str) -> int:
+    """argparse type: a TCP port in [1, 65535] (0: any free port)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, found {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in [0, 65535], found {text}")
+    return v
 
 
 def _steps_arg(text: str) -> int:
@@ -255,9 +268,15 @@ def _run(args) -> int:
     summary_path = summary_path or out_dir / "summary.json"
     plots_dir = plots_dir or out_dir
     events_path = out_dir / "events.jsonl"
+    try:
+        record = _record_options(args, wc, out_dir, stamp, name)
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
 
     from .event_file import EventFileWriter
     from .plots import plot_run
+    from .recording import RecordingError
     from .runtime import SignalStop
     from .scenario_run import run_workcell, summary_table
 
@@ -278,7 +297,10 @@ def _run(args) -> int:
         writer = EventFileWriter(events_path.open("w"))
         try:
             res = run_workcell(wc, progress=None if args.quiet else _progress_printer(), on_event=writer.put,
-                               stop=stop)
+                               stop=stop, record=record)
+        except RecordingError as exc:   # raised before the loop starts: nothing ran
+            print(f"teleop-bridge: recording: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         finally:
             writer_done = writer.close()
         summary = res.summary
@@ -290,6 +312,15 @@ def _run(args) -> int:
         print()
         print(f"summary: {summary_path}")
         print(f"events:  {events_path}")
+        rs = summary.get("recording")
+        if rs:
+            for f in rs["files"]:
+                print(f"record:  {f}")
+            if rs["error"]:
+                print(f"teleop-bridge: recording stopped early: {rs['error']} ({rs['records']} cycles recorded); "
+                      f"teleoperation went on", file=sys.stderr)
+            elif rs["missed"]:
+                print(f"teleop-bridge: the recorder missed {rs['missed']} cycle records (too slow)", file=sys.stderr)
         for p in pngs:
             print(f"plot:    {p}")
         if not pngs:
@@ -345,6 +376,61 @@ def _operator(args) -> int:
         return EXIT_OK
     print(f"teleop-bridge: operator: {args.name}: {args.command} refused: {answer.get('error')}", file=sys.stderr)
     return EXIT_FAULT
+
+
+def _record_options(args, wc, out_dir: pathlib.Path, stamp: str, name: str):
+    """The run's recording: ``--record FILE`` or the workcell's ``[recording]`` (enabled), or None.
+    The file's folder is checked (and created) before the run."""
+    from . import workcell as W
+    from .recording import RecordOptions
+
+    rc = wc.recording
+    if args.record:
+        path = _writable_file("--record", args.record)
+    elif rc.enabled or args.foxglove is not None:
+        base = W.base_dir_of(wc)
+        if rc.path:
+            path = _writable_file("recording.path", base / rc.path)
+        elif rc.dir:
+            path = _writable_dir("recording.dir", base / rc.dir) / f"{stamp}-{name}.mcap"
+        else:
+            path = out_dir / "recording.mcap"
+    else:
+        return None
+    split_bytes = None if rc.split_size_mb is None else int(rc.split_size_mb * 1e6)
+    return RecordOptions(pathlib.Path(path), split_bytes, rc.split_duration_s, args.foxglove)
+
+
+def _plot(args) -> int:
+    from .plots import PlotData, plot
+    from .recording import RecordingError, read
+
+    try:
+        rec = read(args.files, salvage=args.salvage)
+    except RecordingError as exc:
+        print(f"teleop-bridge: plot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    for note in rec.notes:
+        print(f"teleop-bridge: plot: {note}", file=sys.stderr)
+    try:
+        out = _writable_dir("--out", args.out)
+    except UsageError as exc:
+        print(f"teleop-bridge: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        data = PlotData.of_recording(rec)
+    except Exception as exc:   # a workcell whose models are not on this machine, ...
+        print(f"teleop-bridge: plot: {rec.files[0]}: cannot rebuild the recorded workcell here: "
+              f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    pngs = plot(data, out)
+    n = rec.recorder.n
+    print(f"{', '.join(map(str, rec.files))}: workcell {rec.name}, {n} cycles, {len(rec.events)} events")
+    for p in pngs:
+        print(f"plot:    {p}")
+    if not pngs:
+        print(f"plots:   none (the recording has {n} cycles)")
+    return EXIT_OK
 
 
 def _check_config(args) -> int:
@@ -634,6 +720,8 @@ def _bench(args) -> int:
         out = bench.controller(steps=args.steps)
     elif args.what == "soak":
         out = bench.soak(minutes=args.minutes)
+    elif args.what == "record":
+        out = bench.record(seconds=args.seconds, rounds=args.rounds or 3)
     elif args.what == "zenoh":
         from .bench_zenoh import zenoh
 
@@ -642,6 +730,10 @@ def _bench(args) -> int:
         from .bench_can import can
 
         out = can(seconds=args.seconds)
+    elif args.what == "gil":
+        from .bench_monitor import gil
+
+        out = gil(seconds=args.seconds, switch_interval=args.switch_interval)
     elif args.driver == "can402":
         from .bench_can import loop_can402
 
@@ -650,12 +742,8 @@ def _bench(args) -> int:
         from .bench_zenoh import loop_crtk_zenoh
 
         out = loop_crtk_zenoh(seconds=args.seconds)
-    elif args.what == "gil":
-        from .bench_monitor import gil
-
-        out = gil(seconds=args.seconds, switch_interval=args.switch_interval)
     else:
-        out = bench.loop(seconds=args.seconds, telemetry=args.telemetry, rounds=args.rounds,
+        out = bench.loop(seconds=args.seconds, telemetry=args.telemetry, rounds=args.rounds or 1,
                          switch_interval=args.switch_interval, modes=tuple(args.mode) if args.mode else None,
                          align=not args.no_align)
     print(json.dumps(out, indent=2))
@@ -679,6 +767,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--plots", help="write the PNG plots here (default: in the run folder)")
     r.add_argument("--out", default="runs", help="folder for run outputs (default: runs/)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--record", metavar="FILE.mcap",
+                   help="record the run to MCAP (Foxglove); default: the workcell's [recording] table")
+    r.add_argument("--foxglove", type=_port_arg, metavar="PORT",
+                   help="serve the recording's channels live to Foxglove on ws://127.0.0.1:PORT (records too)")
     r.set_defaults(func=_run)
     sv = sub.add_parser("serve", help="the bridge as a service: real clock, until SIGTERM/SIGINT, starts DISABLED "
                         "(deploy/teleop-bridge.service)")
@@ -697,6 +789,13 @@ def build_parser() -> argparse.ArgumentParser:
     op.add_argument("--reason", help="a short text for the event log")
     op.add_argument("--timeout", type=_seconds_arg, default=5.0, help="seconds to wait for the answer")
     op.set_defaults(func=_operator)
+    pl = sub.add_parser("plot", help="the scenario plots (PNG) from an MCAP recording")
+    pl.add_argument("files", nargs="+", metavar="FILE.mcap",
+                    help="a recording, a part of a split one (its other parts are found), or a folder")
+    pl.add_argument("--out", default=".", help="folder for the PNGs (default: the current folder)")
+    pl.add_argument("--salvage", action="store_true",
+                    help="read a file that was never closed (killed process, full disk) up to the damage")
+    pl.set_defaults(func=_plot)
     c = sub.add_parser("check-config", help="validate a configuration file")
     c.add_argument("file")
     c.set_defaults(func=_check_config)
@@ -715,7 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--duration", type=_seconds_arg, help="quit after this many seconds (default: at Ctrl-C)")
     mo.set_defaults(func=_monitor)
     b = sub.add_parser("bench", help="benchmarks that print figures (JSON, last on stdout)")
-    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "can", "gil"])
+    b.add_argument("what", choices=["controller", "loop", "soak", "zenoh", "can", "gil", "record"])
     b.add_argument("--driver", choices=["mock", "crtk_zenoh", "can402"], default="mock",
                    help="loop: mock devices (default), crtk_zenoh against sim-dvrk or can402 against sim-can in "
                         "another process (reported next to the mock run)")
@@ -723,7 +822,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="loop: each run without and with the remote-monitoring publisher (zenoh on loopback)")
     b.add_argument("--no-align", action="store_true",
                    help="loop --telemetry: the publisher does not wait for the loop's idle part of the period")
-    b.add_argument("--rounds", type=_steps_arg, default=1, help="loop --telemetry: rounds of off/on (alternating)")
+    b.add_argument("--rounds", type=_steps_arg,
+                   help="loop --telemetry: rounds of off/on, alternating (default 1); record: runs without and "
+                        "with recording, each (default 3)")
     b.add_argument("--mode", action="append", choices=["default", "fifo"],
                    help="loop: only these (default: default, and fifo where permitted)")
     b.add_argument("--switch-interval", type=_float_arg("seconds", "expected seconds", "expected seconds in [1e-6, 0.1]",

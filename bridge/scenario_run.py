@@ -25,6 +25,7 @@ class RunResult:
     stats: object
     summary: dict
     metrics: dict
+    recording: object = None     # the recording.McapRecorder of a recorded run
 
 
 def loop_config(wc: W.Workcell) -> LoopConfig:
@@ -41,7 +42,8 @@ def loop_config(wc: W.Workcell) -> LoopConfig:
                       simulated=not wc.realtime)
 
 
-def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monitor_session=None) -> RunResult:
+def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monitor_session=None,
+                 record=None) -> RunResult:
     """Build workcell ``wc``, run it on the simulated (or, with ``realtime``, the real) clock, and
     summarise it from the encoders.
 
@@ -51,7 +53,9 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monito
 
     With ``[monitoring] enabled`` the remote-monitoring publisher (``bridge.monitor_pub``) is
     started before the loop (so before the real-time settings) and closed after the shutdown
-    (its liveliness token goes last); ``monitor_session`` replaces its ``zenoh.open`` (tests)."""
+    (its liveliness token goes last); ``monitor_session`` replaces its ``zenoh.open`` (tests).
+    ``record`` (``recording.RecordOptions``-like: path, split_bytes, split_s, foxglove_port): an MCAP
+    recorder fed from a cycle tap and the events, closed after the run."""
     loop = loop_config(wc)
     clock = RealClock() if wc.realtime else SimClock(start=SIM_START_S)
     t0 = clock.now() + SCRIPT_LEAD_S
@@ -60,7 +64,20 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monito
     bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params, on_event=on_event)
     bridge.recorder = Recorder(bridge, capacity=int(math.ceil(duration / loop.period_s)) + 16)
     runner = Runner(bridge, loop, clock)
-    monitor = start_monitoring(wc, bridge, runner, open_session=monitor_session)
+    recorder = None
+    if record is not None:
+        from .recording import McapRecorder
+
+        meta = {**scn.scene.meta, **scn.meta, "scenario": scn.name, "beta": float(scn.scene.config.beta)}
+        recorder = McapRecorder(bridge, record.path, workcell=wc, meta=meta, split_bytes=record.split_bytes,
+                                split_s=record.split_s, foxglove_port=record.foxglove_port,
+                                stats=lambda: runner.scheduler.stats, clock_now=clock.now)
+    try:
+        monitor = start_monitoring(wc, bridge, runner, open_session=monitor_session)
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        raise
     if stop is not None:
         stop.attach([pr.master for pr in bridge.pairs], clock.now, lambda: bridge.heartbeat)
     # the scripts start at t0; start the loop there too so operator time and run time agree
@@ -68,14 +85,20 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monito
         clock.sleep_until(t0)
         stats = runner.run(duration, progress=progress, should_stop=stop)
     finally:
-        if monitor is not None:
-            monitor.close()
+        try:
+            if recorder is not None:
+                recorder.close()
+        finally:
+            if monitor is not None:
+                monitor.close()
     metrics = bridge.recorder.encoder_metrics(bridge)
     summary = summarize(scn, bridge, stats, metrics, duration, wc.realtime)
     summary["loop"]["stopped_by"] = runner.stop_reason
     if monitor is not None:
         summary["monitoring"] = monitor.summary()
-    return RunResult(scn, bridge, stats, summary, metrics)
+    if recorder is not None:
+        summary["recording"] = recorder.status()
+    return RunResult(scn, bridge, stats, summary, metrics, recorder)
 
 
 def run_scenario(name: str, overrides: dict | None = None, *, beta: float | None = None,

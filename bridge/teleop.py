@@ -27,6 +27,7 @@ dVRK PID) and are what every reported distance is computed from.
 """
 from __future__ import annotations
 
+import collections
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -175,6 +176,7 @@ class Bridge:
         # events from other threads (post_event), emitted by the loop in its publish phase
         self._posted: deque = deque(maxlen=1024)
         self.taps: list = []   # bridge.tap.CycleTap: records for telemetry/recording threads
+        self._posted: collections.deque = collections.deque()   # events from other threads (post)
 
     # ------------------------------------------------------------------ operator interface
     @property
@@ -342,6 +344,11 @@ class Bridge:
         self.taps.append(tap)
         return tap
 
+    def post(self, level: Level, source: str, code: Code, message: str) -> None:
+        """An event from another thread (the recorder's writer, a telemetry publisher): emitted by
+        the loop thread in its next publish phase, so the event log has one writer."""
+        self._posted.append((level, source, code, message))
+
     def publish(self) -> None:
         """Hand this cycle's record to the recorder (if any) and to the taps (copies for other
         threads: no encoding, no I/O here), then start the next record."""
@@ -355,6 +362,9 @@ class Bridge:
             except Exception as exc:  # recording is off the critical path: say so, keep going
                 self.emit(Level.WARNING, "recorder", Code.RECORDER_ERROR, f"recording stopped: {exc}")
                 self.recorder = None
+        posted = self._posted
+        while posted:
+            self.emit(*posted.popleft())
         self.cycles.advance()
 
     # ------------------------------------------------------------------ update, in order

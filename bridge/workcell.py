@@ -411,6 +411,27 @@ class MonitoringSection(Strict):
                                       "counted as dropped")] = 10_000
 
 
+class RecordingSection(Strict):
+    """MCAP recording of every run (``teleop-bridge run --record FILE`` turns it on for one run and
+    names the file). Relative paths are taken from the folder of the workcell file."""
+
+    enabled: Annotated[bool, Field(description="record every run")] = False
+    path: Annotated[Annotated[str, Field(min_length=1)] | None,
+                    Field(description="the recording's file (.mcap)")] = None
+    dir: Annotated[Annotated[str, Field(min_length=1)] | None,
+                   Field(description="folder for one TIME-WORKCELL.mcap per run (default: the run folder)")] = None
+    split_size_mb: Annotated[Annotated[float, Field(gt=0.0, le=1e6)] | None,
+                             Field(description="MB on disk; a new file past this size")] = None
+    split_duration_s: Annotated[Annotated[float, Field(gt=0.0, le=DURATION_MAX_S)] | None,
+                                Field(description="s of run time; a new file after this long")] = None
+
+    @model_validator(mode="after")
+    def _one_place(self):
+        if self.path is not None and self.dir is not None:
+            raise ValueError("give path or dir, not both")
+        return self
+
+
 class Workcell(Strict):
     """A teleoperation workcell (one TOML file)."""
 
@@ -429,6 +450,7 @@ class Workcell(Strict):
     can: CanSection | None = None
     sim: SimSection = SimSection()
     monitoring: MonitoringSection = MonitoringSection()
+    recording: RecordingSection = RecordingSection()
 
     source: ClassVar[str] = "<config>"
 
@@ -680,6 +702,13 @@ def parse(data: dict, source: str = "<config>", overrides: dict | None = None,
     if issues:
         raise ConfigError(source, issues)
     return wc
+
+
+def effective(wc: Workcell) -> dict:
+    """The workcell as validated (defaults filled in, overrides applied) as plain JSON values, the
+    keys as the file spells them: ``parse(effective(wc), ..., base_dir=base_dir_of(wc))`` gives
+    ``wc`` back (a recording carries it)."""
+    return wc.model_dump(mode="json", by_alias=True, exclude_none=True)
 
 
 def source_of(wc: Workcell) -> str:
