@@ -217,6 +217,7 @@ class TeleopQP:
         self._S = np.zeros((6 * self.N, self.n))
         self._S_blocks = [self._S[6 * i:6 * i + 6, s] for i, s in enumerate(self.cols)]
         self._v = np.zeros(6 * self.N)
+        self._v_blocks = [self._v[6 * i:6 * i + 6] for i in range(self.N)]   # (views made once)
         self._P_full = np.zeros((self.n, self.n))   # S^T S (without Lambda), dense
         self._P_flat = self._P_full.reshape(-1)
         self._lam_diag = np.concatenate([wi * l2 for wi, l2 in zip(w, self.lam2)]) if self.n else np.zeros(0)
@@ -280,6 +281,9 @@ class TeleopQP:
         # distance, which appears and disappears) keep the plain VFI; the others are compensated.
         self._drift_rows = np.array([1.0 if c.smooth_rows is None or c.smooth_rows[r] else 0.0
                                      for c in self.constraints for r in range(c.rows)])
+        self._all_smooth = bool(self._drift_rows.all())   # then the row mask is skipped
+        self._sigma_col = self._scale[:, None]              # (a view made once)
+        self._inv_dt = 1.0 / config.dt
         self._q_prev = np.zeros(self.n)
         self._dq = np.zeros(self.n)
 
@@ -361,6 +365,8 @@ class TeleopQP:
         self._daqp_bl = np.full(m + n, -1e30)
         self.zero = np.zeros(self.n)
         self._excess = np.zeros(m + 2 * n)
+        # its three parts as views made once: W x - w, x - ub, lb - x
+        self._excess_parts = self._excess[:m], self._excess[m:m + n], self._excess[m + n:]
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
 
@@ -397,7 +403,10 @@ class TeleopQP:
             bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
             return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
         x, status, iters, solve_us, solver, accepted = self._solve_with_fallback()
-        if not accepted or not math.isfinite(float(x.sum())):
+        # The violation is finite whenever x is (every datum it uses was checked finite above), so
+        # x itself is summed only when the violation is not: one reduction less per step.
+        viol = self._violation(x) if accepted else math.nan
+        if not accepted or (not math.isfinite(viol) and not math.isfinite(float(x.sum()))):
             name = status if isinstance(status, str) else _STATUS_NAMES.get(status, "solver_error")
             if accepted:
                 name = "non_finite_output"
@@ -411,7 +420,7 @@ class TeleopQP:
                 else:
                     self._daqp_model = None
             return r
-        x, viol, scaled = self._certified(x)
+        x, viol, scaled = self._certified(x, viol)
         # An inaccurate solution is used only once certified feasible (it is then safe, just not
         # quite optimal); anything still violating a hard constraint is refused.
         ok = viol <= self.config.tolerance
@@ -424,7 +433,6 @@ class TeleopQP:
         """P (in OSQP's data order) and f from the kinematics of every robot; returns the tracking
         errors (m, rad) per robot. P = S^T S + diag(w Lambda^2) and f = S^T v, one product each,
         with S the stacked pre-scaled tip Jacobians (see ``_objective_setup``)."""
-        v = self._v
         te, re = [], []
         for i, k in enumerate(self.kins):
             np.multiply(k.J6, self._c6[i], out=self._S_blocks[i])
@@ -433,7 +441,7 @@ class TeleopQP:
             ex, ey, ez = tx - dx, ty - dy, tz - dz
             sigma, g, angle = rotation_term_floats(k.quat, r_d[i].tolist())
             ct, cr = self._vt[i], self._vr[i]
-            v[6 * i:6 * i + 6] = (ct * ex, ct * ey, ct * ez, cr * g[0], cr * g[1], cr * g[2])
+            self._v_blocks[i][:] = (ct * ex, ct * ey, ct * ez, cr * g[0], cr * g[1], cr * g[2])
             te.append(math.sqrt(ex * ex + ey * ey + ez * ez))
             re.append(angle)
         # (array methods and fancy indexing: cheaper than the np.* functions on these sizes)
@@ -442,7 +450,7 @@ class TeleopQP:
         Px = self._Px
         Px[:] = self._P_flat[self._pidx]
         Px += self._lam_px
-        v.dot(S, out=self.f)
+        self._v.dot(S, out=self.f)
         return te, re
 
     def _assemble_constraints(self, qs) -> None:
@@ -458,9 +466,7 @@ class TeleopQP:
             J = (k.J6 if slots[0] == "tip" else k.J6_shaft) if len(slots) == 1 else \
                 np.concatenate([k.J6 if sk == "tip" else k.J6_shaft for sk in slots])
             np.matmul(G, J, out=Wi)
-        qall = self._qall
-        for s, q in zip(self.cols, qs):
-            qall[s] = q
+        np.concatenate(qs, out=self._qall)   # (one call, not one slice assignment per robot)
         if cfg.drift_compensation and m:
             self._compensate_drift()
         # Joint-limit VFI rows and velocity limits, all robots at once:
@@ -526,10 +532,10 @@ class TeleopQP:
             accepted = True  # used only if certified feasible (see step), and labelled as such
         return x, status, iters, solve_us, solver, accepted
 
-    def _certified(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """Scale x back towards zero if a row still exceeds w: (x, its violation, the scale)."""
+    def _certified(self, x: np.ndarray, viol: float) -> tuple[np.ndarray, float, float]:
+        """Scale x back towards zero if a row still exceeds w (``viol``: x's violation): (x, its
+        violation, the scale)."""
         scaled = 1.0
-        viol = self._violation(x)
         if viol > self.config.tolerance:
             scaled = self._certify(x)
             x = x * scaled
@@ -622,11 +628,12 @@ class TeleopQP:
                 np.maximum(short, 0.0, out=short)
                 np.minimum(short, DRIFT_CURVATURE_BOUND * dq2, out=short)
                 # smooth distances only (see __init__), as a rate: / (sigma dt)
-                short *= self._drift_rows
+                if not self._all_smooth:
+                    short *= self._drift_rows
                 short /= sigma
-                short *= 1.0 / dt
+                short *= self._inv_dt
                 w -= short
-        np.multiply(sigma[:, None], self.W, out=self._drift_a)
+        np.multiply(self._sigma_col, self.W, out=self._drift_a)
         self._drift_b, self._drift_b_next = b_next, self._drift_b
         self._have_prev = True
 
@@ -638,7 +645,8 @@ class TeleopQP:
             ext.update_data_mat(P_x=self._Px, P_i=None, A_x=self._Ax, A_i=None)
             ext.solve()
             info = ext.info
-            return np.array(ext.solution.x), info.status_val, int(info.iter), info.solve_time * 1e6
+            # (osqp 1.x hands out a fresh copy of x at every access: no second copy; a test checks it)
+            return ext.solution.x, info.status_val, int(info.iter), info.solve_time * 1e6
         # the public API keeps the arrays it is given (as its scipy matrices' data): hand it copies
         self.solver.update(Px=self._Px.copy(), Ax=self._Ax.copy(), q=self.f.copy(), l=self.l.copy(),
                            u=self.u.copy())
@@ -647,14 +655,13 @@ class TeleopQP:
 
     def _violation(self, x: np.ndarray) -> float:
         """Worst violation of W x <= w and lb <= x <= ub (0 if none)."""
-        m, n = self.m, self.n
-        z = self._excess   # [W x - w, x - ub, lb - x]: one reduction
-        if m:
-            np.dot(self.W, x, out=z[:m])
-            z[:m] -= self.w
-        np.subtract(x, self.ub, out=z[m:m + n])
-        np.subtract(self.lb, x, out=z[m + n:])
-        return max(float(z.max()), 0.0)
+        zw, zu, zl = self._excess_parts   # of [W x - w, x - ub, lb - x]: one reduction
+        if self.m:
+            np.dot(self.W, x, out=zw)
+            zw -= self.w
+        np.subtract(x, self.ub, out=zu)
+        np.subtract(self.lb, x, out=zl)
+        return max(float(self._excess.max()), 0.0)
 
     def _certify(self, x: np.ndarray) -> float:
         """Largest s in [0, 1] with s*x feasible, where rows allow it (w >= 0 there)."""

@@ -151,3 +151,19 @@ def test_the_public_osqp_api_path_gives_the_extension_paths_solutions(name):
     assert [(x.status, x.solver) for x in ra] == [(x.status, x.solver) for x in rb]
     assert all(np.array_equal(x.qdot, y.qdot) for x, y in zip(ra, rb))
     assert any(x.solver == "osqp" for x in ra)
+
+
+def test_osqp_hands_out_a_fresh_solution_array_per_access():
+    """_solve returns OSQP's ``solution.x`` without copying it: that is safe only while the
+    extension gives a new array at every access (osqp 1.x does), never a view of its workspace
+    that the next solve would overwrite. A step's qdot must survive the next step unchanged."""
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t0, r0 = sc.home_targets()
+    first = qp.step(sc.q0, t0, r0)
+    assert first.solver == "osqp"
+    kept = first.qdot.copy()
+    a, b = qp._ext.solution.x, qp._ext.solution.x
+    assert a is not b and not np.shares_memory(a, b) and a.flags.owndata
+    qp.step(sc.q0, [t + 0.01 for t in t0], r0)
+    assert np.array_equal(first.qdot, kept)
