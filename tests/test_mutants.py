@@ -299,6 +299,25 @@ def test_a_converged_fallback_is_used_and_timed(monkeypatch):
     assert _whole_half_seconds_us(res.step_time_us) and res.step_time_us > res.solve_time_us
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_solution_is_non_finite_output_and_resets_the_warm_start(monkeypatch, bad):
+    """OSQP 'solved' with a NaN or infinite entry in x: status non_finite_output (not a
+    violation), zero command, and OSQP's iterates are reset before the next step. The step checks
+    the violation first and sums x only when that is not finite, so this protects the order."""
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    for j in (0, qp.n - 1):
+        x = np.zeros(qp.n)
+        x[j] = bad
+        monkeypatch.setattr(qp, "_solve", lambda x=x: (x, 1, 10, 1.0))   # 1 = solved
+        resets = []
+        monkeypatch.setattr(qp.solver, "warm_start", lambda **kw: resets.append(kw))
+        res = qp.step(sc.q0, t, r)
+        assert res.ok is False and res.status == "non_finite_output" and res.solver == "osqp"
+        assert np.array_equal(res.qdot, np.zeros(qp.n)) and len(resets) == 1
+
+
 def test_a_failed_step_still_reports_the_tracking_errors():
     """On failure (infeasible) ok is the bool False and translation/rotation errors are the real
     per-robot errors, not placeholders."""
