@@ -44,6 +44,9 @@ from . import quaternion as Q
 from .constraints import Constraint, JointLimits
 
 _S = osqp.SolverStatus
+# The ufunc reductions themselves: ndarray.sum/max/any go through a Python wrapper in numpy's
+# _methods module first (the same reduction, bit for bit, at a few hundred ns more per call).
+_sum, _max, _any = np.add.reduce, np.maximum.reduce, np.logical_or.reduce
 OSQP_INFTY = 1e30
 # Bound on |d2 g / dq2| for every row here (g in m or m^2, q in rad or m): about 10x the largest
 # curvature of a tip or shaft distance of these arms. Caps the drift compensation (see below).
@@ -309,6 +312,7 @@ class TeleopQP:
         self._jl_eta2 = np.vstack([self._jl_eta, self._jl_eta])
         self._v_max2 = np.vstack([self.v_max, self.v_max])
         self._neg_v_max2 = -self._v_max2
+        self._crossed = np.zeros(self.n, dtype=bool)   # where a tightened box would be empty
 
     def _sparsity_and_solver(self) -> None:
         """Set-up 4: the fixed sparsity patterns of P and A = [W; I], the index maps that gather
@@ -345,6 +349,7 @@ class TeleopQP:
         self._LU = self._arena[o:].reshape(2, m + n)
         self.l, self.u = self._LU[0], self._LU[1]
         self._u_rows, self._LU_bounds = self._LU[1, :m], self._LU[:, m:]
+        self._lb_t, self._ub_t = self._LU_bounds   # its rows, as views made once
         self.l[:] = -OSQP_INFTY
         self.u[:] = OSQP_INFTY
         self._Ax[:] = np.where(rows_a >= m, 1.0, 0.0)
@@ -399,7 +404,10 @@ class TeleopQP:
         self._assemble_constraints(qs)
         # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
         # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
-        if not math.isfinite(float(self._arena.sum())):
+        if not math.isfinite(float(_sum(self._arena))):
+            # this step's rows are no linearisation to compensate the next step against (a NaN
+            # kept there would fail the next step too): the next step starts afresh, as after a jump
+            self._have_prev = False
             bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
             return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
         x, status, iters, solve_us, solver, accepted = self._solve_with_fallback()
@@ -483,8 +491,8 @@ class TeleopQP:
         np.subtract(self.w, cfg.margin, out=self._u_rows)
         # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
         np.add(B, self._margin2, out=self._LU_bounds)
-        lb_t, ub_t = self._LU_bounds
-        if (lb_t > ub_t).any():
+        lb_t, ub_t = self._lb_t, self._ub_t
+        if _any(np.greater(lb_t, ub_t, out=self._crossed)):
             mid = 0.5 * (self.lb + self.ub)
             np.maximum(ub_t, mid, out=ub_t)
             np.minimum(lb_t, mid, out=lb_t)
@@ -661,7 +669,7 @@ class TeleopQP:
             zw -= self.w
         np.subtract(x, self.ub, out=zu)
         np.subtract(self.lb, x, out=zl)
-        return max(float(self._excess.max()), 0.0)
+        return max(float(_max(self._excess)), 0.0)
 
     def _certify(self, x: np.ndarray) -> float:
         """Largest s in [0, 1] with s*x feasible, where rows allow it (w >= 0 there)."""

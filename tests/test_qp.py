@@ -209,6 +209,33 @@ def test_non_finite_inputs_give_status_and_zero_command(where, value):
     assert res.ok
 
 
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+@pytest.mark.parametrize("where", ["plane offset", "sphere centre"])
+def test_non_finite_constraint_data_gives_status_and_zero_command(where, value):
+    """Finite inputs but a constraint whose data is not finite (a plane offset or an entry-sphere
+    centre set to NaN or inf by a caller): non_finite_data, zero command, OSQP never sees it, and
+    the very next step with the data repaired works (the drift compensation does not carry the
+    bad step's rows over). The offset reaches only w (u's rows), the centre W (A's data) and w:
+    the finiteness check covers both, not only the objective."""
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    plane = next(c for c in qp.constraints if isinstance(c, C.PointPlane))
+    sphere = next(c for c in qp.constraints if isinstance(c, C.PointLine))
+    saved = plane.c.copy(), sphere.point.position.copy()
+    if where == "plane offset":
+        plane.c = plane.c.copy()
+        plane.c[2] = value
+    else:
+        sphere.point.position = sphere.point.position.copy()
+        sphere.point.position[1] = value
+    res = qp.step(sc.q0, t, r)
+    assert not res.ok and res.status == "non_finite_data"
+    assert np.all(res.qdot == 0.0) and res.iterations == 0
+    plane.c, sphere.point.position = saved
+    assert qp.step(sc.q0, t, r).ok
+
+
 def test_iteration_limit_gives_status_and_zero_command():
     sc = infant_scene()
     sc.config = replace(sc.config, max_iter=1, fallback=False)

@@ -495,3 +495,28 @@ def test_the_reference_rows_are_the_derivatives_of_their_distances():
                 moving[c.name] = moving.get(c.name, False) or abs(b["zeta"]) > 1e-6
     assert checked > 60
     assert sum(moving.values()) >= 5, moving   # the zeta terms were exercised, not all zero
+
+
+@pytest.mark.parametrize("name", ["infant", "mixed"])
+def test_a_joint_far_beyond_its_limit_gets_the_collapsed_box(name, monkeypatch):
+    """A joint further beyond a limit than its velocity limit over eta_d saturates both of its
+    bounds at the same velocity limit, so the tightened box [lb + margin, ub - margin] is empty and
+    both bounds collapse to its middle. The random trials above stay short of that; here joints
+    are put past either limit by 1.5 v_max / eta_d, and OSQP's data equals the reference with the
+    collapse (and only those joints collapsed)."""
+    scene = SCENES[name]()
+    qp, patterns = captured_qp(scene, monkeypatch)
+    t0, r0 = scene.home_targets()
+    qs = [q.copy() for q in scene.q0]
+    back = {}   # joint (over all robots) -> the velocity it must move back at
+    for jl in qp.joint_limits:
+        k, s = qp.kins[jl.robot], qp.cols[jl.robot]
+        over = 1.5 * k.v_max / jl.eta_d
+        qs[jl.robot][0] = k.q_max[0] + over[0]      # first joint past its upper limit
+        qs[jl.robot][-1] = k.q_min[-1] - over[-1]   # last joint past its lower limit
+        back[s.start], back[s.stop - 1] = -k.v_max[0], k.v_max[-1]
+    _, (P, qv, A, l, u), _ = check_step(qp, patterns, qs, t0, r0, None)
+    m = qp.m
+    assert sorted(np.flatnonzero(l[m:] == u[m:]).tolist()) == sorted(back)
+    for j, v in back.items():
+        assert l[m + j] == u[m + j] == v
