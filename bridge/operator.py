@@ -79,8 +79,17 @@ class OperatorCommands:
             return {"ok": False, "error": f"unknown command {command!r}; expected {' or '.join(COMMANDS)}"}
         done = threading.Event()
         answer: dict = {}
+        # taken (by the loop) or withdrawn (by this thread on timeout), decided once under the
+        # lock: a request whose asker was told it failed must never run later (a stalled loop, or
+        # one still starting its devices, would otherwise enable teleoperation unannounced)
+        decided = threading.Lock()
+        fate: list[str] = []
 
         def run(bridge) -> None:
+            with decided:
+                if fate:
+                    return          # withdrawn: the asker got an error and may have walked away
+                fate.append("taken")
             why = f" ({reason})" if reason else ""
             bridge.emit(Level.INFO, "operator", Code.OPERATOR_COMMAND,
                         f"{command} requested by {operator} via {via}{why}; state {bridge.state.name}")
@@ -90,8 +99,16 @@ class OperatorCommands:
 
         self.queue.append(run)
         if not done.wait(self.timeout_s):
-            return {"ok": False, "command": command,
-                    "error": f"the loop did not take the request within {self.timeout_s:g} s (still queued)"}
+            with decided:
+                if not fate:
+                    fate.append("withdrawn")
+            if fate[0] == "withdrawn":
+                return {"ok": False, "command": command,
+                        "error": f"the loop did not take the request within {self.timeout_s:g} s "
+                                 f"(withdrawn: it will not run; ask again)"}
+            if not done.wait(self.timeout_s):
+                return {"ok": False, "command": command, "error": "the loop took the request but it "
+                        "failed (see the log)"}
         return dict(answer)
 
 

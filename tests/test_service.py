@@ -451,7 +451,7 @@ def test_operator_request_names_who_asked_and_times_out_when_the_loop_is_gone():
     assert ops.request("reboot", "alice", "x") == {"ok": False, "error": "unknown command 'reboot'; expected "
                                                    "enable or disable"}
     ans = ops.request("enable", "alice", "x")                  # nobody runs the queue
-    assert not ans["ok"] and "did not take the request" in ans["error"]
+    assert not ans["ok"] and "did not take the request" in ans["error"] and "will not run" in ans["error"]
 
 
 def test_zenoh_operator_queries_reach_the_loop_and_bad_ones_change_nothing():
@@ -748,3 +748,35 @@ def test_serve_publishes_its_status_for_monitors_and_withdraws_its_token_at_the_
         assert not any(wc.name in t for t in left), left
     finally:
         z.close()
+
+
+def test_an_operator_request_that_timed_out_never_runs_later():
+    """Review hR: a request answered "did not take the request" stayed queued and ran once the
+    loop got to it (e.g. an enable asked while the devices were still starting, executed after
+    the operator was told it failed)."""
+    ops = OperatorCommands(deque(), timeout_s=0.1)
+    ans = ops.request("enable", "alice", "x")          # the loop is not cycling yet
+    assert not ans["ok"] and "will not run" in ans["error"]
+    calls = []
+
+    class FakeBridge:
+        state = type("S", (), {"name": "DISABLED"})()
+
+        def emit(self, *a):
+            calls.append("event")
+
+        def enable(self):
+            calls.append("enable")
+
+        def disable(self):
+            calls.append("disable")
+
+    while ops.queue:                                   # the loop starts cycling afterwards
+        ops.queue.popleft()(FakeBridge())
+    assert calls == []
+    # a request the loop takes in time still runs and is answered
+    t = threading.Thread(target=lambda: (time.sleep(0.02), ops.queue.popleft()(FakeBridge())))
+    t.start()
+    assert ops.request("disable", "alice", "x")["ok"]
+    t.join()
+    assert calls == ["event", "disable"]
