@@ -34,6 +34,7 @@ KEY_ROOT = "teleop_bridge"
 _OPERATOR = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
 REASON_MAX = 200
 ANSWER_TIMEOUT_S = 2.0   # how long a request waits for the loop to take it
+QUERY_BACKLOG = 16       # operator queries waiting to be answered; beyond it the oldest are dropped
 
 
 def operator_key(name: str, command: str = "*") -> str:
@@ -121,8 +122,13 @@ class ZenohOperatorServer:
         self.prefix = operator_key(name, "")
         self.refused = 0
         # A channel, not a callback: a request waits for the loop, which must not hold up zenoh's
-        # own threads (they also carry the devices' data). This thread answers the queries.
-        self._queryable = session.declare_queryable(operator_key(name))
+        # own threads (they also carry the devices' data). This thread answers the queries. A ring,
+        # not the default FIFO: a full FIFO blocks zenoh's receive thread (the session is shared with
+        # the devices: a flood of queries would stop their samples); the ring drops the oldest
+        # waiting query instead (its querier gets no reply: "no bridge answered").
+        import zenoh
+
+        self._queryable = session.declare_queryable(operator_key(name), zenoh.handlers.RingChannel(QUERY_BACKLOG))
         self._thread = threading.Thread(target=self._serve, name="operator queries", daemon=True)
         self._thread.start()
 

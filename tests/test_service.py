@@ -780,3 +780,45 @@ def test_an_operator_request_that_timed_out_never_runs_later():
     assert ops.request("disable", "alice", "x")["ok"]
     t.join()
     assert calls == ["event", "disable"]
+
+
+def test_a_flood_of_operator_queries_does_not_stop_the_sessions_device_data():
+    """Review hR: the operator queryable used zenoh's default FIFO channel (bounded, blocking):
+    with the loop not taking requests (starting its devices, or stalled) a few hundred queries
+    filled it and blocked zenoh's receive thread, so the session (shared with the crtk_zenoh
+    devices) delivered no more samples."""
+    import zenoh
+
+    port = _free_port()
+
+    def cfg(**kw):
+        c = zenoh.Config()
+        c.insert_json5("scouting/multicast/enabled", "false")
+        for k, v in kw.items():
+            c.insert_json5(k, json.dumps(v))
+        return c
+
+    srv_s = zenoh.open(cfg(mode="peer", **{"listen/endpoints": [f"tcp/127.0.0.1:{port}"]}))
+    cli_s = zenoh.open(cfg(mode="client", **{"connect/endpoints": [f"tcp/127.0.0.1:{port}"]}))
+    got = []
+    sub = srv_s.declare_subscriber("dev/measured_js", lambda s: got.append(1))
+    srv = ZenohOperatorServer(srv_s, "lab1", OperatorCommands(deque(maxlen=64), timeout_s=0.5))
+    try:
+        time.sleep(0.3)
+        pub = cli_s.declare_publisher("dev/measured_js")
+        pending = [cli_s.get("teleop_bridge/lab1/operator/enable", payload=b'{"operator": "bob"}', timeout=30)
+                   for _ in range(400)]                       # nobody runs the queue
+        time.sleep(1.0)
+        for _ in range(5):
+            pub.put(b"q")
+            time.sleep(0.1)
+        t_end = time.monotonic() + 3.0
+        while len(got) < 5 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert len(got) == 5, f"{len(got)} of 5 device samples delivered during the query flood"
+        del pending
+    finally:
+        srv.close()
+        sub.undeclare()
+        cli_s.close()
+        srv_s.close()
