@@ -513,3 +513,53 @@ def test_a_bus_whose_receive_fails_is_a_fault_naming_it_and_enable_does_not_hide
     rig.cycle(200)
     assert rig.b.state is not TeleopState.FOLLOWING
     assert "bus left-b: receive failed" in dev.not_ready(0.0, 0.05)
+
+
+def test_a_remote_bus_whose_peer_stops_reading_never_blocks_a_send(monkeypatch):
+    """Review hR: a remote (python-can-remote) bus whose peer stops reading (sim-can stopped or
+    hung, the connection still open) filled the TCP buffers and then blocked the loop in the
+    websocket's sendall for good (seen with sim-can under SIGSTOP: the loop stopped after about
+    100 s of FAULT, in the RPDO/SYNC sends). A send now waits at most REMOTE_IO_TIMEOUT_S, loses
+    the link, and later sends fail at once."""
+    import socket
+    import threading
+
+    from drivers.can402 import driver as D
+
+    a, b = socket.socketpair()               # b: the peer, which never reads
+    a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    b.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+
+    class FakeRemoteBus:                     # what RemoteBus.send does: a blocking sendall
+        socket = a
+
+        def send(self, msg):
+            self.socket.sendall(bytes(64))
+
+    link = D._Link(S.CanBus(name="left-a", interface="remote", channel="ws://127.0.0.1:1/"))
+    monkeypatch.setattr(D._Link, "_open_remote", lambda self, can: FakeRemoteBus())
+    link.open()
+    outcome = {}
+
+    def flood():
+        try:
+            for _ in range(100_000):
+                link.send(P.SYNC_ID, b"")
+            outcome["error"] = None
+        except Exception as exc:
+            outcome["error"] = exc
+
+    th = threading.Thread(target=flood, daemon=True)
+    th.start()
+    th.join(5.0)
+    try:
+        assert not th.is_alive(), "a send to a peer that stopped reading blocked"
+        assert outcome["error"] is not None and link.lost is not None and "send failed" in link.lost
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionError):
+            link.send(P.SYNC_ID, b"")
+        assert time.monotonic() - t0 < 0.01
+    finally:
+        b.close()                             # unblocks a send stuck in sendall (without the fix)
+        th.join(5.0)
+        a.close()

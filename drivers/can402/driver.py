@@ -31,7 +31,8 @@ the latch and walks every axis again (fault reset 0x80 on a rising edge, then th
 by cycle; ``not_ready`` says which node is not there yet (a lost ``remote`` bus: restart).
 
 A ``remote`` bus (python-can-remote, a websocket to ``teleop-bridge sim-can`` on 127.0.0.1) is
-opened with a bounded wait (``REMOTE_OPEN_TIMEOUT_S``) and closed within a second.
+opened with a bounded wait (``REMOTE_OPEN_TIMEOUT_S``), its socket operations then bounded by
+``REMOTE_IO_TIMEOUT_S`` (a send that fails or times out loses the link), and closed within a second.
 
 Bad frames are counted by reason (``bad``) and reported once per burst, and never become a
 joint reading: an unknown COB-ID, a wrong DLC, a TPDO whose statusword is no 402 state or whose
@@ -54,6 +55,10 @@ from .settings import Can402Axis, Can402Settings, CanBus, CanSection
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
 PLAUSIBLE_SLACK_S = 0.005       # added to the time since the last sample in the speed plausibility bound
 REMOTE_OPEN_TIMEOUT_S = 10.0    # a remote bus's connect, websocket upgrade and bus request
+# A remote bus's socket operations, once open: a peer that stops reading (hung, stopped, a
+# partition) fills the TCP buffers, and python-can-remote's blocking sendall (or a read of a
+# half-received frame) would then hold the loop for good. Past this the link is lost (a FAULT).
+REMOTE_IO_TIMEOUT_S = 0.05
 
 
 class CanSetupError(RuntimeError):
@@ -79,6 +84,7 @@ class _Link:
         self._message = can.Message
         if self.spec.interface == "remote":
             self.bus = self._open_remote(can)
+            self._bound_io(self.bus)
             return
         kw = {} if self.spec.interface == "virtual" else {"bitrate": self.spec.bitrate}
         try:
@@ -117,10 +123,24 @@ class _Link:
                                 "workcell file?)")
         raise CanSetupError(f"{where}: {type(exc).__name__}: {exc}")
 
+    @staticmethod
+    def _bound_io(bus) -> None:
+        """Every later socket operation of a remote bus waits at most REMOTE_IO_TIMEOUT_S."""
+        sock = getattr(bus, "socket", None)
+        if sock is not None:
+            sock.settimeout(REMOTE_IO_TIMEOUT_S)
+
     def send(self, cob_id: int, data: bytes) -> None:
         if self.lost is not None:
             raise ConnectionError(self.lost)
-        self.bus.send(self._message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        try:
+            self.bus.send(self._message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        except Exception as exc:
+            if self.spec.interface == "remote":
+                # a websocket send that failed or timed out may have sent part of a frame: the
+                # stream is unusable, and the next send must not wait again
+                self.lost = f"send failed: {type(exc).__name__}: {exc or 'timed out'}"
+            raise
 
     def drain(self) -> list:
         out = []
