@@ -325,7 +325,10 @@ class Bridge:
             self._solve(lap)
         except Exception as exc:  # a bug or a driver surprise: safe state, never out of the loop
             self.fault("bridge", Code.EXCEPTION, f"{type(exc).__name__} in the control cycle: {exc}")
-        self._fill_record()
+        try:
+            self._fill_record()
+        except Exception as exc:  # a snapshot the record cannot take (the loop must go on, in FAULT)
+            self.fault("bridge", Code.EXCEPTION, f"{type(exc).__name__} while recording the cycle: {exc}")
         lap("feedback")
 
     def write(self) -> None:

@@ -603,3 +603,22 @@ def test_enable_timeout_fires_in_the_first_cycle_past_the_limit_and_names_each_w
         "bridge", Code.ENABLE_TIMEOUT,
         f"not enabled after {b.params.enable_timeout_s:.1f} s: {slaves[0].name} (not homed), "
         f"{slaves[1].name} (stale ({(times[101] - times[0]) * 1e3:.1f} ms old)), {masters[1].name} (no data)")
+
+
+def test_a_master_sample_the_cycle_record_cannot_take_is_a_fault_not_an_exception_out_of_the_loop():
+    """Review hR: ``Bridge.update`` filled the cycle record outside its try: a master position
+    of shape (3,) that numpy cannot convert to floats (here strings) faulted in the checks, then
+    raised ValueError out of the loop from ``_fill_record``."""
+    b, runner, slaves, masters = make()
+    t_abs = runner.clock.now() + T0_RUN
+
+    def garbage(real, now):
+        snap = real(now)
+        if now >= t_abs and snap.stamp > 0:
+            snap.position = np.array(["a", "b", "c"])
+        return snap
+
+    _wrap_read(masters[0], garbage)
+    runner.run(1.5)                      # must not raise
+    assert b.state is TeleopState.FAULT
+    assert not np.any(masters[0].applied_force)
