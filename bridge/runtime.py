@@ -70,8 +70,9 @@ class Runner:
             progress_every_s: float = 0.5, enable: bool = True,
             should_stop: Callable[[], object] | None = None, notifier: Notifier | None = None,
             commands: deque | None = None, stop_if_startup_fails: bool = False):
-        """Start the devices, enable (unless ``enable`` is False or a device did not start: the
-        bridge is then in FAULT), loop for ``duration`` s (None:
+        """Start the devices, enable (unless ``enable`` is False: then every device is asked to
+        disable, as by an operator's disable; or a device did not start: the bridge is then in
+        FAULT), loop for ``duration`` s (None:
         until stopped) or until ``should_stop()`` is true (checked before each cycle; a string it
         returns is the reason, e.g. ``"SIGTERM"``, kept in ``stop_reason`` and in a
         ``stop_requested`` event). Then hold (every slave its current setpoint again, every master
@@ -95,6 +96,11 @@ class Runner:
             self.stop_reason = "a device failed to start"
         if self.started and enable:
             b.enable()
+        elif self.started:
+            # DISABLED at start is the state an operator's disable leaves: every device asked to
+            # disable (a can402 robot's activate ends with its drives in OPERATION ENABLED, power
+            # stage on; after a restart by systemd they must not stay energized unasked)
+            b.disable_devices()
         tick = None
         if notifier is not None:
             pinger = notifier.pinger()

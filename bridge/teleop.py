@@ -197,6 +197,11 @@ class Bridge:
         """Request disabling: every pair DISABLED, devices asked to disable. Next cycle."""
         self._disable_requested = True
 
+    def disable_devices(self) -> None:
+        """Ask every device to disable now (a run that starts DISABLED: the devices in the state
+        an operator's disable leaves them in), with no state change of the bridge."""
+        self._request_all("disable")
+
     def emit(self, level: Level, source: str, code: Code, message: str, records: list | None = None) -> Event:
         """Record an event (and hand it to the sink) at the current cycle."""
         return self.log.emit(self.now, self.cycle, level, source, code, message, records)

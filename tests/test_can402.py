@@ -563,3 +563,27 @@ def test_a_remote_bus_whose_peer_stops_reading_never_blocks_a_send(monkeypatch):
         b.close()                             # unblocks a send stuck in sendall (without the fix)
         th.join(5.0)
         a.close()
+
+
+def test_a_run_that_starts_disabled_leaves_no_drive_energized_and_enables_on_request():
+    """Review hR: ``serve`` starts DISABLED, but the can402 activate walks every drive to
+    OPERATION ENABLED (power stage on) and nothing asked them to disable: after every start,
+    also a restart by systemd, all 14 drives stayed energized while the bridge said DISABLED
+    (after an operator's disable they are READY TO SWITCH ON). ``Runner.run(enable=False)`` now
+    calls ``Bridge.disable_devices`` (tests/test_service.py checks that); this is its effect, and
+    an operator's enable walks the drives again."""
+    r = Rig()
+    with r.net.serving():
+        assert r.b.startup(), [e.message for e in r.b.events]
+    r.cycle(5)
+    for dev in r.system.slaves:                # what activate leaves (the state serve started in)
+        assert {ax.state for ax in dev.axes} == {P.State.OPERATION_ENABLED}, dev.name
+    r.b.disable_devices()
+    r.cycle(20)
+    for dev in r.system.slaves:
+        assert {ax.state for ax in dev.axes} == {P.State.READY_TO_SWITCH_ON}, dev.name
+    assert r.b.state is TeleopState.DISABLED
+    r.b.enable()
+    r.until(lambda: r.b.state not in (TeleopState.DISABLED, TeleopState.ENABLING), 2000, "enabled")
+    for dev in r.system.slaves:
+        assert {ax.state for ax in dev.axes} == {P.State.OPERATION_ENABLED}, dev.name

@@ -822,3 +822,25 @@ def test_a_flood_of_operator_queries_does_not_stop_the_sessions_device_data():
         sub.undeclare()
         cli_s.close()
         srv_s.close()
+
+
+def test_a_run_that_starts_disabled_asks_every_device_to_disable_before_its_first_cycle():
+    """Review hR: ``Runner.run(enable=False)`` (serve) left every device as its activate left it
+    (a can402 robot: every drive in OPERATION ENABLED; tests/test_can402.py shows the effect).
+    Now every device is asked to disable once started, before the loop's first cycle."""
+    from test_bridge import make
+
+    b, runner, slaves, masters = make()
+    asked: dict[str, list[str]] = {}
+    for dev in [*slaves, *masters]:
+        real = dev.on_request_state
+
+        def rec(command, dev=dev, real=real):
+            asked.setdefault(dev.name, []).append(command)
+            return real(command)
+        dev.on_request_state = rec
+    at_first_cycle = {}
+    runner.run(0.01, actions=[(0.0, lambda br: at_first_cycle.update({k: list(v) for k, v in asked.items()}))],
+               enable=False)
+    assert at_first_cycle == {dev.name: ["disable"] for dev in [*slaves, *masters]}
+    assert b.state.name == "DISABLED"
