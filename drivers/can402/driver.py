@@ -125,10 +125,20 @@ class _Link:
 
     @staticmethod
     def _bound_io(bus) -> None:
-        """Every later socket operation of a remote bus waits at most REMOTE_IO_TIMEOUT_S."""
+        """Every later send or receive on a remote bus's socket waits at most REMOTE_IO_TIMEOUT_S.
+        The kernel's SO_SNDTIMEO / SO_RCVTIMEO, not ``settimeout``: the socket stays in blocking
+        mode, so a call is still one syscall (``settimeout`` adds a poll and a second release of
+        the GIL to each of the cycle's sends; measured, the loop then missed its 50 ms watchdog in
+        the sim-can end-to-end test)."""
+        import socket
+        import struct
+
         sock = getattr(bus, "socket", None)
         if sock is not None:
-            sock.settimeout(REMOTE_IO_TIMEOUT_S)
+            sec = int(REMOTE_IO_TIMEOUT_S)
+            tv = struct.pack("ll", sec, int(round((REMOTE_IO_TIMEOUT_S - sec) * 1e6)))
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, tv)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, tv)
 
     def send(self, cob_id: int, data: bytes) -> None:
         if self.lost is not None:
