@@ -119,18 +119,16 @@ def _denied_puts_never_arrive(sessions, puts, subs, markers):
 def test_a_monitor_cannot_command_a_device_or_put_on_the_bridge_keys(lab):
     port, _, s = lab
     subs = {"servo_jp": _Sub(s["dvrk"], "PSM1/servo_jp"), "state_command": _Sub(s["dvrk"], "PSM1/state_command"),
-            "status": _Sub(s["watcher"], "teleop_bridge/lab/status"),
-            "operator": _Sub(s["bridge"], "teleop_bridge/lab/operator/**")}
-    # positive controls first: the bridge commands the arm, publishes its status; the operator
-    # enables the bridge
+            "status": _Sub(s["watcher"], "teleop_bridge/lab/status")}
+    # positive controls first: the bridge commands the arm, publishes its status (the operator's
+    # enable is a query: test_only_the_operator_user_can_enable_a_serving_bridge)
     _put_until_seen(s["bridge"], "PSM1/servo_jp", subs["servo_jp"], "bridge-servo")
     _put_until_seen(s["bridge"], "PSM1/state_command", subs["state_command"], "bridge-enable")
     _put_until_seen(s["bridge"], "teleop_bridge/lab/status", subs["status"], "bridge-status")
-    _put_until_seen(s["operator"], "teleop_bridge/lab/operator/enable", subs["operator"], "operator-enable")
     m = s["monitor"]
     got = _denied_puts_never_arrive(s, [
         (m, "PSM1/servo_jp", "monitor-servo"), (m, "PSM1/state_command", "monitor-enable"),
-        (m, "teleop_bridge/lab/status", "monitor-status"), (m, "teleop_bridge/lab/operator/enable", "monitor-op"),
+        (m, "teleop_bridge/lab/status", "monitor-status"),
         # the operator may enable the bridge but not command an arm directly either
         (s["operator"], "PSM1/servo_jp", "operator-servo"),
         (s["operator"], "teleop_bridge/lab/status", "operator-status"),
@@ -139,12 +137,67 @@ def test_a_monitor_cannot_command_a_device_or_put_on_the_bridge_keys(lab):
         (s["dvrk2"], "PSM1/servo_jp", "dvrk-servo"),
     ], subs, [(s["bridge"], "PSM1/servo_jp", subs["servo_jp"], "marker-servo"),
               (s["bridge"], "PSM1/state_command", subs["state_command"], "marker-cmd"),
-              (s["bridge"], "teleop_bridge/lab/status", subs["status"], "marker-status"),
-              (s["operator"], "teleop_bridge/lab/operator/enable", subs["operator"], "marker-op")])
+              (s["bridge"], "teleop_bridge/lab/status", subs["status"], "marker-status")])
     assert got["servo_jp"] and set(got["servo_jp"]) == {"bridge-servo", "marker-servo"}
     assert set(got["state_command"]) == {"bridge-enable", "marker-cmd"}
     assert set(got["status"]) == {"bridge-status", "marker-status"}
-    assert set(got["operator"]) == {"operator-enable", "marker-op"}
+
+
+def test_only_the_operator_user_can_enable_a_serving_bridge(lab):
+    """The service's operator path through the router: the bridge's queryable
+    teleop_bridge/<name>/operator/* (bridge.operator) answers the operator user's `enable` and
+    `disable`, each reaching the loop once; the same queries from a monitor (which may query the
+    config) and from the dVRK side get no answer, and nothing of theirs reaches the loop."""
+    from collections import deque
+
+    from bridge.operator import OperatorCommands, ZenohOperatorServer, send
+
+    _, _, s = lab
+    ran: list[str] = []
+
+    class _Loop:     # stands in for the bridge: what the loop thread would do with a request
+        state = type("S", (), {"name": "DISABLED"})()
+
+        def emit(self, *a):
+            ran.append(a[-1])
+
+        def enable(self):
+            ran.append("enable")
+
+        def disable(self):
+            ran.append("disable")
+
+    cmds = OperatorCommands(deque(maxlen=64), timeout_s=5.0)
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            while cmds.queue:
+                cmds.queue.popleft()(_Loop())
+            time.sleep(0.005)
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    server = ZenohOperatorServer(s["bridge"], "lab", cmds)
+    try:
+        t_end = time.monotonic() + 15.0   # the queryable's declaration takes a moment to reach the router
+        while True:
+            answer = send(s["operator"], "lab", "enable", "alice", "positive control", timeout_s=1.0)
+            if answer.get("ok") or time.monotonic() > t_end:
+                break
+        assert answer.get("ok"), answer
+        assert send(s["operator"], "lab", "disable", "alice", timeout_s=5.0).get("ok")
+        before = list(ran)
+        for who in ("monitor", "dvrk"):
+            denied = send(s[who], "lab", "enable", "mallory", timeout_s=1.0)
+            assert not denied.get("ok") and "no bridge 'lab' answered" in denied["error"], (who, denied)
+        time.sleep(SETTLE_S)
+        assert ran == before and ran.count("enable") == 1 and ran.count("disable") == 1, ran
+        assert not any("mallory" in str(x) for x in ran)
+    finally:
+        server.close()
+        stop.set()
+        th.join(5.0)
 
 
 def test_the_monitor_still_gets_a_bridges_telemetry_status_events_and_config(lab, tmp_path):
