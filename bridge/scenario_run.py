@@ -91,6 +91,9 @@ def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monito
         finally:
             if monitor is not None:
                 monitor.close()
+            # what the writer threads posted after the loop's last publish phase (an error while
+            # the recorder drained its queue at close) goes into the log now, after `shutdown`
+            bridge.drain_posted()
     metrics = bridge.recorder.encoder_metrics(bridge)
     summary = summarize(scn, bridge, stats, metrics, duration, wc.realtime)
     summary["loop"]["stopped_by"] = runner.stop_reason

@@ -27,7 +27,6 @@ dVRK PID) and are what every reported distance is computed from.
 """
 from __future__ import annotations
 
-import collections
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -173,10 +172,10 @@ class Bridge:
         self.r_d = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in self.kins]
         self.cycles = CycleLog(sum(n), len(n), len(self.pairs), n_rows=self.qp.m)
         self.recorder = None
-        # events from other threads (post_event), emitted by the loop in its publish phase
-        self._posted: deque = deque(maxlen=1024)
         self.taps: list = []   # bridge.tap.CycleTap: records for telemetry/recording threads
-        self._posted: collections.deque = collections.deque()   # events from other threads (post)
+        # events from other threads (post / post_event), emitted by the loop in its publish phase;
+        # bounded: a thread that posts in a loop cannot grow the bridge's memory
+        self._posted: deque = deque(maxlen=1024)
 
     # ------------------------------------------------------------------ operator interface
     @property
@@ -352,27 +351,21 @@ class Bridge:
         self.taps.append(tap)
         return tap
 
-    def post(self, level: Level, source: str, code: Code, message: str) -> None:
-        """An event from another thread (the recorder's writer, a telemetry publisher): emitted by
-        the loop thread in its next publish phase, so the event log has one writer."""
-        self._posted.append((level, source, code, message))
+    post = post_event   # the recorder's name for it
 
     def publish(self) -> None:
         """Hand this cycle's record to the recorder (if any) and to the taps (copies for other
         threads: no encoding, no I/O here), then start the next record."""
         for tap in self.taps:
             tap.push(self.record)
-        if self._posted:
-            self.drain_posted()
         if self.recorder is not None:
             try:
                 self.recorder.record(self.record)
             except Exception as exc:  # recording is off the critical path: say so, keep going
                 self.emit(Level.WARNING, "recorder", Code.RECORDER_ERROR, f"recording stopped: {exc}")
                 self.recorder = None
-        posted = self._posted
-        while posted:
-            self.emit(*posted.popleft())
+        if self._posted:
+            self.drain_posted()
         self.cycles.advance()
 
     # ------------------------------------------------------------------ update, in order

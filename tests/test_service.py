@@ -454,7 +454,9 @@ def test_operator_request_names_who_asked_and_times_out_when_the_loop_is_gone():
     assert not ans["ok"] and "did not take the request" in ans["error"] and "will not run" in ans["error"]
 
 
-def test_zenoh_operator_queries_reach_the_loop_and_bad_ones_change_nothing():
+def _loopback_pair():
+    """A peer session listening on a free loopback port and a client session connected to it
+    (multicast scouting off)."""
     import zenoh
 
     port = _free_port()
@@ -467,7 +469,11 @@ def test_zenoh_operator_queries_reach_the_loop_and_bad_ones_change_nothing():
         return c
 
     srv_s = zenoh.open(cfg(mode="peer", **{"listen/endpoints": [f"tcp/127.0.0.1:{port}"]}))
-    cli_s = zenoh.open(cfg(mode="client", **{"connect/endpoints": [f"tcp/127.0.0.1:{port}"]}))
+    return srv_s, zenoh.open(cfg(mode="client", **{"connect/endpoints": [f"tcp/127.0.0.1:{port}"]}))
+
+
+def test_zenoh_operator_queries_reach_the_loop_and_bad_ones_change_nothing():
+    srv_s, cli_s = _loopback_pair()
     ops = OperatorCommands()
     srv = ZenohOperatorServer(srv_s, "lab1", ops)
     calls, stop = [], threading.Event()
@@ -787,19 +793,7 @@ def test_a_flood_of_operator_queries_does_not_stop_the_sessions_device_data():
     with the loop not taking requests (starting its devices, or stalled) a few hundred queries
     filled it and blocked zenoh's receive thread, so the session (shared with the crtk_zenoh
     devices) delivered no more samples."""
-    import zenoh
-
-    port = _free_port()
-
-    def cfg(**kw):
-        c = zenoh.Config()
-        c.insert_json5("scouting/multicast/enabled", "false")
-        for k, v in kw.items():
-            c.insert_json5(k, json.dumps(v))
-        return c
-
-    srv_s = zenoh.open(cfg(mode="peer", **{"listen/endpoints": [f"tcp/127.0.0.1:{port}"]}))
-    cli_s = zenoh.open(cfg(mode="client", **{"connect/endpoints": [f"tcp/127.0.0.1:{port}"]}))
+    srv_s, cli_s = _loopback_pair()
     got = []
     sub = srv_s.declare_subscriber("dev/measured_js", lambda s: got.append(1))
     srv = ZenohOperatorServer(srv_s, "lab1", OperatorCommands(deque(maxlen=64), timeout_s=0.5))
