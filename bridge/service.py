@@ -97,6 +97,7 @@ class Service:
         self.bridge: Bridge | None = None
         self.runner: Runner | None = None
         self.monitor = None          # bridge.monitor_pub.MonitorPublisher ([monitoring] enabled)
+        self.recorder = None         # bridge.recording.McapRecorder ([recording] enabled)
 
     def sink(self, event) -> None:
         for out in self.outputs:
@@ -110,8 +111,44 @@ class Service:
         scn = A.build(self.wc, clock=self.clock, t0=t0)
         self.bridge = Bridge(scn.scene, scn.slaves, scn.masters, scn.pairs, scn.params, on_event=self.sink)
         self.runner = Runner(self.bridge, loop_config(self.wc), self.clock)
+        self.open_recording()
         if self.stop is not None:
             self.stop.attach([pr.master for pr in self.bridge.pairs], self.clock.now, lambda: self.bridge.heartbeat)
+
+    def recording_path(self) -> pathlib.Path | None:
+        """Where this start is recorded (``[recording] enabled``): ``path`` or ``dir`` (relative to
+        the workcell file's folder), else ``recording.mcap`` in the start's output folder."""
+        rc = self.wc.recording
+        if not rc.enabled:
+            return None
+        base = W.base_dir_of(self.wc)
+        if rc.path:
+            return base / rc.path
+        if rc.dir:
+            return base / rc.dir / f"{self.out_dir.name}.mcap"
+        return self.out_dir / "recording.mcap"
+
+    def open_recording(self) -> None:
+        """The MCAP recorder of this start (its writer thread starts here, before the loop takes
+        its real-time settings). A recording that cannot be opened is a warning: the service runs
+        unrecorded rather than not at all (the operator sees why in the log and the status)."""
+        path = self.recording_path()
+        if path is None:
+            return
+        from .recording import McapRecorder
+
+        rc = self.wc.recording
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.recorder = McapRecorder(
+                self.bridge, path, workcell=self.wc, meta={"workcell": self.name, "service": True},
+                split_bytes=None if rc.split_size_mb is None else int(rc.split_size_mb * 1e6),
+                split_s=rc.split_duration_s, stats=lambda: self.runner.scheduler.stats, clock_now=self.clock.now)
+        except Exception as exc:   # an unwritable folder, a bad path
+            self.bridge.emit(Level.WARNING, "recorder", Code.RECORDER_ERROR,
+                             f"not recording: cannot open {path}: {exc}; the service runs unrecorded")
+            return
+        self.bridge.emit(Level.INFO, "service", Code.SERVICE, f"recording to {path}")
 
     def open_operator_paths(self) -> None:
         """The zenoh queryable (with a ``[zenoh]`` table) and the console (``--console``)."""
@@ -150,6 +187,14 @@ class Service:
         return EXIT_OK
 
     def close(self) -> None:
+        if self.recorder is not None:   # after the shutdown event: the file ends with it
+            try:
+                self.recorder.close()
+            except Exception as exc:
+                print(f"teleop-bridge: closing the recording: {exc}", file=sys.stderr)
+            self.recorder = None
+            if self.bridge is not None:
+                self.bridge.drain_posted()   # an error met while the writer drained at close
         if self.monitor is not None:   # after the shutdown event: its liveliness token goes last
             try:
                 self.monitor.close()

@@ -838,3 +838,52 @@ def test_a_run_that_starts_disabled_asks_every_device_to_disable_before_its_firs
                enable=False)
     assert at_first_cycle == {dev.name: ["disable"] for dev in [*slaves, *masters]}
     assert b.state.name == "DISABLED"
+
+
+def _serve_until(svc, pred, timeout_s=START_TIMEOUT_S, sig=signal.SIGTERM):
+    """Run ``svc`` in this (the main) thread until ``pred()`` holds, then signal the stop."""
+    def watcher():
+        t_end = time.monotonic() + timeout_s
+        while not pred() and time.monotonic() < t_end:
+            time.sleep(0.02)
+        os.kill(os.getpid(), sig)
+
+    th = threading.Thread(target=watcher, daemon=True)
+    th.start()
+    rc = svc.run()
+    th.join(10)
+    return rc
+
+
+@pytest.mark.parametrize("where", ["default", "unwritable"])
+def test_serve_records_each_start_when_the_workcell_says_so(tmp_path, where):
+    """[recording] enabled: each start of the service writes recording.mcap in its output folder,
+    closed after the shutdown event (read back: cycles, the service's events, the workcell). A
+    recording that cannot be opened is a warning event and the service runs unrecorded."""
+    from bridge.recording import read
+
+    ov = {"realtime": True, "recording.enabled": True}
+    if where == "unwritable":
+        blocker = tmp_path / "a-file"
+        blocker.write_text("not a folder")
+        ov["recording.path"] = str(blocker / "rec.mcap")
+    wc = W.load(_service_workcell(tmp_path), ov)
+    out = tmp_path / "session"
+    out.mkdir()
+    with SignalStop() as stop:
+        svc = Service(wc, out, None, None, None, stop)
+        svc.build()
+        b = svc.bridge
+        rc = _serve_until(svc, lambda: b.cycle > 200)
+    assert rc == 0 and svc.recorder is None
+    codes = [e.code for e in b.events]
+    if where == "unwritable":
+        (warn,) = [e for e in b.events if e.code is Code.RECORDER_ERROR]
+        assert "not recording" in warn.message and "runs unrecorded" in warn.message
+        assert Code.SHUTDOWN in codes and not (out / "recording.mcap").exists()
+        return
+    rec = read(out / "recording.mcap")
+    assert rec.recorder.n > 150                     # the cycles of the run, from the file
+    got = [e["code"] for e in rec.events]
+    assert got[-1] == "shutdown" and "stop_requested" in got and "service" in got
+    assert rec.name == wc.name and Code.RECORDER_ERROR not in codes
