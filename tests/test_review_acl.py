@@ -1,0 +1,85 @@
+"""Review: through the router, only the operator user gets an enable to a serving bridge (not a
+second process holding the bridge's credentials, not a monitor using a wildcard key)."""
+import threading
+import time
+from collections import deque
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from test_zenoh_acl import SETTLE_S, _client, _router  # noqa: E402
+from test_fake_dvrk import _free_port  # noqa: E402
+
+
+@pytest.fixture
+def lab2(tmp_path):
+    port = _free_port()
+    router = _router(tmp_path, port)
+    s = {}
+    try:
+        for u in ("bridge", "monitor", "operator", "dvrk"):
+            s[u] = _client(u, port)
+        s["bridge2"] = _client("bridge", port)     # another process with the bridge's user
+        yield s
+    finally:
+        for z in s.values():
+            z.close()
+        router.close()
+
+
+def _serve(s):
+    from bridge.operator import OperatorCommands, ZenohOperatorServer
+    ran = []
+
+    class _Loop:
+        state = type("S", (), {"name": "DISABLED"})()
+
+        def emit(self, *a):
+            ran.append(a[-1])
+
+        def enable(self):
+            ran.append("enable")
+
+        def disable(self):
+            ran.append("disable")
+
+    cmds = OperatorCommands(deque(maxlen=64), timeout_s=5.0)
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            while cmds.queue:
+                cmds.queue.popleft()(_Loop())
+            time.sleep(0.005)
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    server = ZenohOperatorServer(s["bridge"], "lab", cmds)
+    return ran, server, stop, th
+
+
+def test_no_subject_but_the_operator_gets_an_enable_through(lab2):
+    from bridge.operator import send
+    s = lab2
+    ran, server, stop, th = _serve(s)
+    try:
+        t_end = time.monotonic() + 15.0
+        while True:   # positive control
+            answer = send(s["operator"], "lab", "disable", "alice", timeout_s=1.0)
+            if answer.get("ok") or time.monotonic() > t_end:
+                break
+        assert answer.get("ok"), answer
+        results = {}
+        for who in ("bridge2", "monitor", "dvrk"):
+            results[who] = send(s[who], "lab", "enable", "mallory", timeout_s=1.0).get("ok")
+        # a monitor's wildcard queries (the operator queryable matches them too)
+        for key in ("teleop_bridge/**", "teleop_bridge/lab/**", "teleop_bridge/*/*", "**"):
+            got = list(s["monitor"].get(key, payload='{"operator": "mallory"}', timeout=1.0))
+            results[f"monitor {key}"] = [str(r.ok.key_expr) for r in got if r.ok is not None]
+        time.sleep(SETTLE_S)
+        assert "enable" not in ran and not any("mallory" in str(x) for x in ran), (ran, results)
+    finally:
+        server.close()
+        stop.set()
+        th.join(5.0)
