@@ -331,7 +331,7 @@ def _ok(status, dev) -> None:
         raise RuntimeError(f"{dev.name}: {status.message}")
 
 
-def loop_can402(seconds: float = 10.0, period_s: float = PERIOD_S) -> dict:
+def loop_can402(seconds: float = 10.0, period_s: float = PERIOD_S, modes: tuple[str, ...] | None = None) -> dict:
     """``bench loop --driver can402``: the loop figures of the infant-can workcell doing its CAN
     I/O (14 axes, 4 buses) against sim-can in another process at ``period_s``, next to the
     mock-device loop run in the same session (``bench.loop``, at its 1 kHz). Default settings
@@ -340,7 +340,7 @@ def loop_can402(seconds: float = 10.0, period_s: float = PERIOD_S) -> dict:
     from . import bench
     from .bench_zenoh import _loop_figures, _run_bridge
 
-    mock = bench.loop(seconds=seconds)     # at its own 1 kHz (its watchdogs are 3 ms: it faults at 5 ms)
+    mock = bench.loop(seconds=seconds, modes=modes)     # at its own 1 kHz (its watchdogs are 3 ms: it faults at 5 ms)
     with tempfile.TemporaryDirectory(prefix="bench-loop-can-") as tmp:
         work = pathlib.Path(tmp)
         cfg = work / "infant-can-bench.toml"

@@ -171,13 +171,13 @@ def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False
     return out
 
 
-def loop_crtk_zenoh(seconds: float = 10.0, period_s: float = 0.001) -> dict:
+def loop_crtk_zenoh(seconds: float = 10.0, period_s: float = 0.001, modes: tuple[str, ...] | None = None) -> dict:
     """``bench loop --driver crtk_zenoh``: the loop figures of the dvrk-zenoh workcell doing its zenoh
     I/O (2 PSMs, 2 MTMs and the console) against the fake dVRK, next to the mock-driver loop run in
     the same session (``bench.loop``)."""
     from . import bench
 
-    mock = bench.loop(seconds=seconds, period_s=period_s)
+    mock = bench.loop(seconds=seconds, period_s=period_s, modes=modes)
     with tempfile.TemporaryDirectory(prefix="bench-loop-zenoh-") as tmp:
         work = pathlib.Path(tmp)
         port = _free_port()
@@ -187,6 +187,8 @@ def loop_crtk_zenoh(seconds: float = 10.0, period_s: float = 0.001) -> dict:
         runs = {}
         try:
             for label, rt in (("default", False), ("fifo", True)):
+                if modes is not None and label not in modes:
+                    continue
                 bridge, runner, stats = _run_bridge(cfg, seconds, rt)
                 runs[label] = _loop_figures(bridge, runner, stats)
         finally:

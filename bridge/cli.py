@@ -713,9 +713,35 @@ def _name_arg(text: str) -> str:
     return text
 
 
+# the flags each bench takes (any other, given with a value other than its default, is a usage
+# error: a flag silently ignored, e.g. `bench loop --driver can402 --mode default` running FIFO)
+_BENCH_FLAGS = {
+    "controller": {"steps"}, "soak": {"minutes"}, "record": {"seconds", "rounds"}, "zenoh": {"seconds"},
+    "can": {"seconds"}, "gil": {"seconds", "switch_interval"},
+    "loop": {"driver", "telemetry", "no_align", "rounds", "mode", "switch_interval", "seconds"},
+    "loop-device": {"driver", "mode", "seconds"},   # loop --driver crtk_zenoh|can402
+}
+_BENCH_DEFAULTS = {"driver": "mock", "telemetry": False, "no_align": False, "rounds": None, "mode": None,
+                   "switch_interval": None, "steps": 3000, "seconds": 10.0, "minutes": 30.0}
+
+
+def _bench_flags_apply(args) -> bool:
+    kind = "loop-device" if args.what == "loop" and args.driver != "mock" else args.what
+    extra = [k for k, d in _BENCH_DEFAULTS.items() if getattr(args, k) != d and k not in _BENCH_FLAGS[kind]]
+    if extra:
+        what = "loop --driver " + args.driver if kind == "loop-device" else args.what
+        flags = ", ".join("--" + k.replace("_", "-") for k in extra)
+        print(f"teleop-bridge: bench {what} does not take {flags}", file=sys.stderr)
+        return False
+    return True
+
+
 def _bench(args) -> int:
     from . import bench
 
+    if not _bench_flags_apply(args):
+        return EXIT_USAGE
+    modes = tuple(args.mode) if args.mode else None
     if args.what == "controller":
         out = bench.controller(steps=args.steps)
     elif args.what == "soak":
@@ -737,14 +763,14 @@ def _bench(args) -> int:
     elif args.driver == "can402":
         from .bench_can import loop_can402
 
-        out = loop_can402(seconds=args.seconds)
+        out = loop_can402(seconds=args.seconds, modes=modes)
     elif args.driver == "crtk_zenoh":
         from .bench_zenoh import loop_crtk_zenoh
 
-        out = loop_crtk_zenoh(seconds=args.seconds)
+        out = loop_crtk_zenoh(seconds=args.seconds, modes=modes)
     else:
         out = bench.loop(seconds=args.seconds, telemetry=args.telemetry, rounds=args.rounds or 1,
-                         switch_interval=args.switch_interval, modes=tuple(args.mode) if args.mode else None,
+                         switch_interval=args.switch_interval, modes=modes,
                          align=not args.no_align)
     print(json.dumps(out, indent=2))
     return EXIT_OK
