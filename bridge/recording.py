@@ -484,6 +484,7 @@ class McapRecorder:
         except Exception as exc:
             if self.server is not None:
                 self.server.stop()
+            bridge.taps.remove(self.tap)   # no reader will ever take from it: the loop would fill it for nothing
             raise RecordingError(f"cannot write {self.files[-1] if self.files else self.path}: "
                                  f"{_describe(exc)}") from None
         bridge.log.add_sink(self.put_event)
