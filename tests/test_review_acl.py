@@ -83,3 +83,45 @@ def test_no_subject_but_the_operator_gets_an_enable_through(lab2):
         server.close()
         stop.set()
         th.join(5.0)
+
+
+def test_the_operator_and_monitor_commands_work_through_the_router(tmp_path, capsys):
+    from bridge import cli
+    from bridge import workcell as W
+    from bridge.scenario_run import run_workcell
+    from test_zenoh_acl import ZDIR
+
+    port = _free_port()
+    router = _router(tmp_path, port)
+    bridge = _client("bridge", port)
+    s = {"bridge": bridge}
+    ran, server, stop, th = _serve(s)
+    try:
+        ep = f"tcp/127.0.0.1:{port}"
+        t_end = time.monotonic() + 15.0
+        while True:
+            rc = cli.main(["operator", "enable", "--name", "lab", "--as", "alice", "--timeout", "1",
+                           "--zenoh-config", str(ZDIR / "operator.json5"), "--connect", ep])
+            if rc == 0 or time.monotonic() > t_end:
+                break
+        assert rc == 0 and "enable" in ran, (rc, capsys.readouterr())
+        wc = W.load(W.shipped("dvrk-priority"), {
+            "duration_s": 6.0, "name": "lab2", "monitoring.enabled": True,
+            "monitoring.zenoh": {"config_file": str(ZDIR / "bridge.json5"), "connect": [ep]}})
+        out = {}
+        run = threading.Thread(target=lambda: out.update(res=run_workcell(wc)), daemon=True)
+        run.start()
+        time.sleep(1.0)
+        capsys.readouterr()
+        rc = cli.main(["monitor", "--zenoh-config", str(ZDIR / "monitor.json5"), "--connect", ep,
+                       "--duration", "2", "lab2"])
+        text = capsys.readouterr()
+        run.join(120)
+        assert rc == 0, text
+        assert "lab2" in text.out and "NOT FOUND" not in text.out, text.out[-2000:]
+    finally:
+        server.close()
+        stop.set()
+        th.join(5.0)
+        bridge.close()
+        router.close()
