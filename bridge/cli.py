@@ -6,14 +6,17 @@
   teleop-bridge serve --config FILE [--out DIR] [--log-format text|json] [--console]
                       (the systemd service: real clock, until signalled, starts DISABLED)
   teleop-bridge operator enable|disable --name NAME --as OPERATOR [--connect ENDPOINT]
-                      [--zenoh-config FILE] [--reason TEXT]   (ask a serving bridge, over zenoh)
+                      [--zenoh-config FILE] [--reason TEXT] [--timeout S]   (ask a serving bridge, over zenoh)
   teleop-bridge plot FILE.mcap|DIR ... [--out DIR] [--salvage]   (the scenario plots from a recording)
   teleop-bridge check-config FILE        (exit 0 and the workcell, or every error and exit 3)
-  teleop-bridge monitor [--connect ENDPOINT] [--zenoh-config FILE] [NAME...]   (live view; Ctrl-C quits)
-  teleop-bridge bench controller|loop|record|soak|zenoh|can|gil [--driver mock|crtk_zenoh|can402]
-                      [loop: --telemetry --rounds N --switch-interval S]
+  teleop-bridge monitor [--connect ENDPOINT ...] [--zenoh-config FILE] [--prefix P] [--find-timeout S]
+                        [--duration S] [NAME ...]   (live view; Ctrl-C quits)
+  teleop-bridge bench controller|loop|record|soak|zenoh|can|gil [--steps N] [--seconds S] [--minutes M]
+                      [--driver mock|crtk_zenoh|can402] [--telemetry] [--rounds N] [--mode default|fifo]
+                      [--switch-interval S] [--no-align]   (a flag the bench does not take: exit 2)
   teleop-bridge sim-dvrk --config FILE [--listen ENDPOINT] [--zenoh-config FILE] [--rate HZ] [--ros-period S] [--duration S]
-                         [--inject SPEC ...] [--stats FILE.json]   (a fake dVRK over zenoh)
+                         [--heartbeat-ms MS] [--script-start serve|enable] [--inject SPEC ...]
+                         [--stats FILE.json]   (a fake dVRK over zenoh)
   teleop-bridge sim-can --config FILE [--bandwidth-hz HZ] [--duration S] [--inject SPEC ...]
                         [--stats FILE.json]   (simulated CAN drives over python-can-remote)
 
