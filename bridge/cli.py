@@ -861,7 +861,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="loop, gil: sys.setswitchinterval for the bench (Python's default 0.005)")
     b.add_argument("--steps", type=_steps_arg, default=3000, help="controller: consecutive steps per case")
     b.add_argument("--seconds", type=_seconds_arg, default=10.0,
-                   help="loop, zenoh: seconds per run; can: seconds per measurement (default 10)")
+                   help="loop, zenoh, record, gil: seconds per run; can: seconds per measurement (default 10)")
     b.add_argument("--minutes", type=_minutes_arg, default=30.0, help="soak: minutes per scenario (real clock)")
     b.set_defaults(func=_bench)
     f = sub.add_parser("sim-dvrk", help="a fake dVRK: serve the workcell's crtk_zenoh robots and masters over zenoh")
