@@ -143,19 +143,17 @@ def test_a_monitor_cannot_command_a_device_or_put_on_the_bridge_keys(lab):
     assert set(got["status"]) == {"bridge-status", "marker-status"}
 
 
-def test_only_the_operator_user_can_enable_a_serving_bridge(lab):
-    """The service's operator path through the router: the bridge's queryable
-    teleop_bridge/<name>/operator/* (bridge.operator) answers the operator user's `enable` and
-    `disable`, each reaching the loop once; the same queries from a monitor (which may query the
-    config) and from the dVRK side get no answer, and nothing of theirs reaches the loop."""
+def _serve(s):
+    """The operator queryable of bridge "lab" on ``s["bridge"]`` (bridge.operator), with a thread
+    standing in for the loop: it runs each request against a stand-in bridge and records what ran.
+    Returns (ran, server, stop, thread)."""
     from collections import deque
 
-    from bridge.operator import OperatorCommands, ZenohOperatorServer, send
+    from bridge.operator import OperatorCommands, ZenohOperatorServer
 
-    _, _, s = lab
-    ran: list[str] = []
+    ran = []
 
-    class _Loop:     # stands in for the bridge: what the loop thread would do with a request
+    class _Loop:
         state = type("S", (), {"name": "DISABLED"})()
 
         def emit(self, *a):
@@ -179,6 +177,18 @@ def test_only_the_operator_user_can_enable_a_serving_bridge(lab):
     th = threading.Thread(target=loop, daemon=True)
     th.start()
     server = ZenohOperatorServer(s["bridge"], "lab", cmds)
+    return ran, server, stop, th
+
+
+def test_only_the_operator_user_can_enable_a_serving_bridge(lab):
+    """The service's operator path through the router: the bridge's queryable
+    teleop_bridge/<name>/operator/* (bridge.operator) answers the operator user's `enable` and
+    `disable`, each reaching the loop once; the same queries from a monitor (which may query the
+    config) and from the dVRK side get no answer, and nothing of theirs reaches the loop."""
+    from bridge.operator import send
+
+    _, _, s = lab
+    ran, server, stop, th = _serve(s)
     try:
         t_end = time.monotonic() + 15.0   # the queryable's declaration takes a moment to reach the router
         while True:

@@ -8,7 +8,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from test_zenoh_acl import SETTLE_S, _client, _router  # noqa: E402
+from test_zenoh_acl import SETTLE_S, _client, _router, _serve  # noqa: E402
 from test_fake_dvrk import _free_port  # noqa: E402
 
 
@@ -26,37 +26,6 @@ def lab2(tmp_path):
         for z in s.values():
             z.close()
         router.close()
-
-
-def _serve(s):
-    from bridge.operator import OperatorCommands, ZenohOperatorServer
-    ran = []
-
-    class _Loop:
-        state = type("S", (), {"name": "DISABLED"})()
-
-        def emit(self, *a):
-            ran.append(a[-1])
-
-        def enable(self):
-            ran.append("enable")
-
-        def disable(self):
-            ran.append("disable")
-
-    cmds = OperatorCommands(deque(maxlen=64), timeout_s=5.0)
-    stop = threading.Event()
-
-    def loop():
-        while not stop.is_set():
-            while cmds.queue:
-                cmds.queue.popleft()(_Loop())
-            time.sleep(0.005)
-
-    th = threading.Thread(target=loop, daemon=True)
-    th.start()
-    server = ZenohOperatorServer(s["bridge"], "lab", cmds)
-    return ran, server, stop, th
 
 
 def test_no_subject_but_the_operator_gets_an_enable_through(lab2):
