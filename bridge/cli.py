@@ -604,6 +604,8 @@ def _sim_dvrk(args) -> int:
 
 
 def _sim_can(args) -> int:
+    from sim_backends.sim_can import SimCanServer, SimCanSetupError
+
     from . import workcell as W
 
     try:
@@ -613,8 +615,6 @@ def _sim_can(args) -> int:
         return EXIT_USAGE
     try:
         wc = W.load(args.config)
-        from sim_backends.sim_can import SimCanServer, SimCanSetupError
-
         server = SimCanServer(wc, bandwidth_hz=args.bandwidth_hz)
     except W.ConfigError as exc:
         print(_config_errors(exc), file=sys.stderr)

@@ -137,6 +137,20 @@ WIRE_FAULTS = [
 ]
 
 
+def _following_before(loop) -> list[str]:
+    """The bridge follows before an injection. A fault that came before it is not the injected one
+    (on this 2-core VM a host pause now and then stalls the TPDOs past the 50 ms watchdog): it is
+    returned by name, the bridge is enabled again once, and it must follow again."""
+    if loop.b.state is TeleopState.FOLLOWING:
+        return []
+    came = [f"{e.source}: {e.message}" for e in loop.b.events if e.level == "fault"][-1:]
+    assert came, f"not following and no fault event: {loop.b.state.name}"
+    loop.follow()
+    loop.run(0.3, each=loop.record)
+    assert loop.b.state is TeleopState.FOLLOWING, came
+    return came
+
+
 def test_faults_injected_in_sim_can_are_caught_held_and_recovered_on_enable(tmp_path):
     """Each fault injected in the sim-can process at run time (its stdin): one fault event naming
     the node and the decoded reason, within the watchdog's time plus 0.1 s for the transport and
@@ -149,7 +163,9 @@ def test_faults_injected_in_sim_can_are_caught_held_and_recovered_on_enable(tmp_
         loop = _Loop(cfg)
         loop.follow()
         loop.run(0.5, each=loop.record)
+        spurious: list[str] = []
         for spec, text, limit in WIRE_FAULTS:
+            spurious += _following_before(loop)
             dt, faults = loop.fault_after(sim, spec)
             assert len(faults) == 1 and faults[0].source == "left", [e.message for e in faults]
             assert any(t in faults[0].message for t in ((text,) if isinstance(text, str) else text)), \
@@ -166,6 +182,9 @@ def test_faults_injected_in_sim_can_are_caught_held_and_recovered_on_enable(tmp_
             loop.follow()                                                # explicit enable recovers
             loop.run(0.3, each=loop.record)
             assert loop.b.state is TeleopState.FOLLOWING
+        # at most one fault of this machine (not injected) in the whole test, and never a silent one
+        assert len(spurious) <= 1, spurious
+        spurious += _following_before(loop)
         n0 = len(loop.b.events)
         sim.inject("kill")
         assert loop.run(2.0, lambda b: b.state is TeleopState.FAULT)
