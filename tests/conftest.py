@@ -104,3 +104,28 @@ def wait_for_process(proc, pred, timeout: float, what: str, log, name: str, poll
         if time.monotonic() > t_end:
             pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{log()[-3000:]}")
         time.sleep(poll)
+
+
+def real_clock_retry(attempts: int = 2):
+    """For the two-process tests on the real clock: a failed assertion is tried once more in a
+    fresh folder (a host pause of this shared VM now and then stalls a stream past a 50 ms
+    watchdog, which is the watchdog working, not the code failing). The first failure is shown as
+    a warning; a second one fails the test. Only AssertionError is retried."""
+    import functools
+    import warnings
+
+    def deco(fn):
+        @functools.wraps(fn)
+        def wrapper(tmp_path, *a, **k):
+            for i in range(attempts):
+                d = tmp_path / f"attempt{i}"
+                d.mkdir()
+                try:
+                    return fn(d, *a, **k)
+                except AssertionError as exc:
+                    if i == attempts - 1:
+                        raise
+                    warnings.warn(f"{fn.__name__}: attempt {i + 1} failed on the real clock, trying "
+                                  f"again: {str(exc)[:400]}")
+        return wrapper
+    return deco

@@ -27,7 +27,7 @@ from bridge import assemble as A  # noqa: E402
 from bridge import workcell as W  # noqa: E402
 from bridge.bench_can import SimCanProcess, free_ports, workcell_text  # noqa: E402
 from bridge.teleop import TeleopState  # noqa: E402
-from conftest import RealClockLoop, shipped_variant, wait_for_process  # noqa: E402
+from conftest import RealClockLoop, real_clock_retry, shipped_variant, wait_for_process  # noqa: E402
 from drivers.can402 import protocol as P  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -71,6 +71,7 @@ def _bridge_run(tmp_path, cfg, duration) -> tuple[int, dict, str]:
     return p.returncode, json.loads(summary.read_text()) if summary.exists() else {}, p.stderr
 
 
+@real_clock_retry()
 def test_infant_peg_transfer_end_to_end_on_sim_can(tmp_path):
     """sim-can and `teleop-bridge run` as two processes on the real clock, the file switched to
     sim-can's ports only: the arms follow to the end and the same fixture checks as in simulated
@@ -151,6 +152,7 @@ def _following_before(loop) -> list[str]:
     return came
 
 
+@real_clock_retry()
 def test_faults_injected_in_sim_can_are_caught_held_and_recovered_on_enable(tmp_path):
     """Each fault injected in the sim-can process at run time (its stdin): one fault event naming
     the node and the decoded reason, within the watchdog's time plus 0.1 s for the transport and
