@@ -10,7 +10,7 @@ UV_VERSION := 0.13.15
 LOCK_VENV ?= .venv-lock
 LOCK_EXTRAS := --extra test
 
-.PHONY: demo test bench lock lock-upgrade mutate clean
+.PHONY: demo test test-sim-can bench lock lock-upgrade mutate clean
 
 # Installs exactly the locked versions (hashes checked), then the project itself without
 # dependencies and without build isolation (the locked setuptools builds it: nothing unpinned
@@ -44,6 +44,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# The two sim-can runs on the real clock (left out of `make test`: they starve next to the suite)
+test-sim-can: $(STAMP)
+	TELEOP_BRIDGE_SIM_CAN=1 $(BIN)/python -m pytest tests/test_can_integration.py
 
 bench: $(STAMP)
 	$(BIN)/teleop-bridge bench controller
