@@ -1,19 +1,22 @@
 """``teleop-bridge bench can`` and ``bench loop --driver can402``: the CAN transport, the can402
 driver's per-cycle I/O, and the bridge's loop doing that I/O against the simulated drives of
-``teleop-bridge sim-can`` in another process (python-can-remote on 127.0.0.1).
+``teleop-bridge sim-can`` in another process on 127.0.0.1, over sim-can's ``loopback`` transport
+(as shipped: a cycle's frames in one write) and over ``remote`` (python-can-remote: one websocket
+message per frame), side by side in one run, at the shipped 2 ms period.
 
 - ``round_trip_us``: one frame out, one back: an expedited SDO read of the statusword (0x6041)
   answered by a simulated drive, on python-can ``virtual`` (the drives served from a thread of
-  this process, one thread per bus as in sim-can) and over ``remote`` (sim-can's process; the
-  frame crosses its websocket twice).
+  this process, one thread per bus as in sim-can) and over ``loopback`` and ``remote`` (sim-can's
+  process; the frame crosses a socket twice).
 - ``sync_to_tpdo_us``: from the RPDOs and SYNCs of a cycle sent to the last TPDO1 of every axis
   received, on the 14 axes and 4 buses of the infant-can workcell with the drives operational
   (the driver's own configure and activate), the buses polled with a 50 us sleep when empty.
 - ``throughput_frames_per_s``: frames sent back to back by one client, received by another on
-  the same bus (``virtual``: two buses of this process; ``remote``: two websockets to sim-can).
+  the same bus (``virtual``: two buses of this process; otherwise two clients of sim-can);
+  ``throughput_batched_frames_per_s`` (loopback): the same with 45 frames per write, as a cycle's.
 - ``driver_cycle_us``: the can402 driver's ``read`` (drain, decode, checks) and ``write``
-  (encode, 14 RPDOs and 4 SYNCs) of both arms per cycle at the workcell's period, ``virtual``
-  (the drives pumped between cycles, not timed) and ``remote``.
+  (encode, 14 RPDOs and 4 SYNCs) of both arms per cycle at the period, ``virtual`` (the drives
+  pumped between cycles, not timed), ``loopback`` and ``remote``.
 
 Figures are medians and 99th percentiles in microseconds of ``time.perf_counter``; no SCHED_FIFO
 (on a 2-core machine a FIFO loop starves sim-can's threads).
@@ -39,6 +42,9 @@ SHIPPED_PORTS = (54701, 54702, 54703, 54704)
 # bench measures the transport, not the watchdogs; see tests/test_can_integration.py for why a
 # loaded VM needs them).
 PERIOD_S = 0.005
+SHIPPED_PERIOD_S = 0.002
+TRANSPORTS = ("loopback", "remote")
+FRAMES_PER_CYCLE = 45           # the shipped workcell's 4 buses: 14 RPDOs, 4 SYNCs, 28 TPDOs (less the heartbeats)
 POLL_S = 50e-6                  # sync_to_tpdo: the sleep between empty polls (the figures' resolution)
 LOOSE = {"period_s = 0.002                # 500 Hz: see the bus load above":
          "period_s = {T}\noverrun_fault_count = 100",
@@ -70,10 +76,20 @@ def free_ports(n: int) -> list[int]:
             s.close()
 
 
-def workcell_text(ports, period_s: float = PERIOD_S, extra: dict | None = None) -> str:
-    """deploy/configs/infant-can.toml on ``ports`` (4), at ``period_s``, with the bench's watchdogs."""
+SHIPPED_INTERFACE = 'interface = "loopback"          # sim-can on this machine; the lab: "socketcan"'
+
+
+def workcell_text(ports, period_s: float = PERIOD_S, extra: dict | None = None, transport: str = "loopback") -> str:
+    """deploy/configs/infant-can.toml on ``ports`` (4), at ``period_s``, with the bench's watchdogs;
+    ``transport`` "loopback" (sim-can's own, as shipped) or "remote" (python-can-remote)."""
     text = (REPO / "deploy" / "configs" / "infant-can.toml").read_text()
-    moved = {f"ws://127.0.0.1:{old}/": f"ws://127.0.0.1:{new}/" for old, new in zip(SHIPPED_PORTS, ports)}
+    if transport == "remote":
+        moved = {f"tcp://127.0.0.1:{old}\"": f"ws://127.0.0.1:{new}/\"" for old, new in zip(SHIPPED_PORTS, ports)}
+        moved[SHIPPED_INTERFACE] = 'interface = "remote"'
+    elif transport == "loopback":
+        moved = {f"tcp://127.0.0.1:{old}\"": f"tcp://127.0.0.1:{new}\"" for old, new in zip(SHIPPED_PORTS, ports)}
+    else:
+        raise ValueError(f"transport: expected loopback or remote, not {transport!r}")
     for old, new in {**LOOSE, **moved, **(extra or {})}.items():
         if old not in text:
             raise RuntimeError(f"deploy/configs/infant-can.toml changed: {old!r} not found")
@@ -211,8 +227,9 @@ def _driver_cycles(devs, seconds: float, period_s: float, pump=None) -> dict:
             "faults": sorted(faults)}
 
 
-def _throughput(make_bus, n: int = 20_000) -> dict:
-    """Frames/s from one client to another on one bus (``make_bus()`` opens a client)."""
+def _throughput(make_bus, n: int = 20_000, batch: int = 1) -> dict:
+    """Frames/s from one client to another on one bus (``make_bus()`` opens a client); ``batch``
+    > 1: that many frames held and sent in one write (a loopback bus), as a cycle's are."""
     import can
 
     tx, rx = make_bus(), make_bus()
@@ -220,8 +237,14 @@ def _throughput(make_bus, n: int = 20_000) -> dict:
         msg = can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False)
         got = 0
         t0 = time.perf_counter()
-        for _ in range(n):
+        for i in range(n):
+            if batch > 1 and i % batch == 0:
+                tx.hold()
             tx.send(msg)
+            if batch > 1:
+                if i % batch != batch - 1 and i != n - 1:
+                    continue
+                tx.flush()
             while rx.recv(timeout=0.0) is not None:
                 got += 1
         t_sent = time.perf_counter()
@@ -247,7 +270,7 @@ def _devices(wc):
     return A.build(wc).slaves
 
 
-def can(seconds: float = 5.0, period_s: float = PERIOD_S) -> dict:
+def can(seconds: float = 5.0, period_s: float = SHIPPED_PERIOD_S) -> dict:
     """``teleop-bridge bench can``: see the module docstring. ``seconds`` per measurement."""
     import can as pycan
 
@@ -292,38 +315,57 @@ def can(seconds: float = 5.0, period_s: float = PERIOD_S) -> dict:
         ch = f"bench-can-tp-{os.getpid()}"
         virtual["throughput_frames_per_s"] = _throughput(lambda: pycan.Bus(interface="virtual", channel=ch))
         out["virtual"] = virtual
-        # --- remote: sim-can in another process
-        ports = free_ports(4)
-        cfg = work / "infant-can-bench.toml"
-        cfg.write_text(workcell_text(ports, period_s))
-        wc = W.load(cfg)
-        sim = SimCanProcess(cfg, work)
-        remote: dict = {}
-        try:
-            devs = _devices(wc)
-            try:
-                t = time.perf_counter()
-                for d in devs:
-                    _ok(d.configure(), d)
-                remote["configure_s"] = round(time.perf_counter() - t, 3)
-                for d in devs:
-                    _ok(d.activate(), d)
-                remote["round_trip_us"] = _pct(_round_trips(devs[0], seconds))
-                remote["sync_to_tpdo_us"] = _pct(_sync_to_tpdo(devs, seconds, period_s))
-                remote["driver_cycle_us"] = _driver_cycles(devs, seconds, period_s)
-            finally:
-                for d in devs:
-                    d.deactivate()
-                    d.shutdown()
-            url = f"ws://127.0.0.1:{ports[0]}/"
-            remote["throughput_frames_per_s"] = _throughput(lambda: pycan.Bus(interface="remote", channel=url))
-        finally:
-            remote["sim_can"] = {k: v for k, v in sim.stop().items() if k in ("frames", "elapsed_s", "stopped_by")}
-        out["remote"] = remote
+        # --- sim-can in another process, over each transport
+        for transport in TRANSPORTS:
+            out[transport] = _other_process(work, transport, seconds, period_s)
     out["note"] = ("virtual: python-can virtual buses in this process (the drives answer from a thread per bus "
-                   "for the round trips, are pumped between cycles for driver_cycle_us); remote: python-can-remote to "
-                   "teleop-bridge sim-can in another process on 127.0.0.1; no SCHED_FIFO")
+                   "for the round trips, are pumped between cycles for driver_cycle_us); loopback: sim-can's own "
+                   "transport (a cycle's frames in one write) to teleop-bridge sim-can in another process on "
+                   "127.0.0.1; remote: python-can-remote (a websocket message per frame) to the same; no SCHED_FIFO")
     return out
+
+
+def _other_process(work: pathlib.Path, transport: str, seconds: float, period_s: float) -> dict:
+    """The round trips, SYNC to TPDO, driver cycles and throughput against sim-can in another
+    process over ``transport``."""
+    import can as pycan
+
+    from . import workcell as W
+
+    ports = free_ports(4)
+    cfg = work / f"infant-can-bench-{transport}.toml"
+    cfg.write_text(workcell_text(ports, period_s, transport=transport))
+    wc = W.load(cfg)
+    sim = SimCanProcess(cfg, work)
+    res: dict = {}
+    try:
+        devs = _devices(wc)
+        try:
+            t = time.perf_counter()
+            for d in devs:
+                _ok(d.configure(), d)
+            res["configure_s"] = round(time.perf_counter() - t, 3)
+            for d in devs:
+                _ok(d.activate(), d)
+            res["round_trip_us"] = _pct(_round_trips(devs[0], seconds))
+            res["sync_to_tpdo_us"] = _pct(_sync_to_tpdo(devs, seconds, period_s))
+            res["driver_cycle_us"] = _driver_cycles(devs, seconds, period_s)
+        finally:
+            for d in devs:
+                d.deactivate()
+                d.shutdown()
+        if transport == "remote":
+            url = f"ws://127.0.0.1:{ports[0]}/"
+            res["throughput_frames_per_s"] = _throughput(lambda: pycan.Bus(interface="remote", channel=url))
+        else:
+            from drivers.can402.loopback import LoopbackBus
+
+            url = f"tcp://127.0.0.1:{ports[0]}"
+            res["throughput_frames_per_s"] = _throughput(lambda: LoopbackBus(url))
+            res["throughput_batched_frames_per_s"] = _throughput(lambda: LoopbackBus(url), batch=FRAMES_PER_CYCLE)
+    finally:
+        res["sim_can"] = {k: v for k, v in sim.stop().items() if k in ("frames", "elapsed_s", "stopped_by")}
+    return res
 
 
 def _ok(status, dev) -> None:
@@ -331,28 +373,32 @@ def _ok(status, dev) -> None:
         raise RuntimeError(f"{dev.name}: {status.message}")
 
 
-def loop_can402(seconds: float = 10.0, period_s: float = PERIOD_S, modes: tuple[str, ...] | None = None) -> dict:
+def loop_can402(seconds: float = 10.0, period_s: float = SHIPPED_PERIOD_S, modes: tuple[str, ...] | None = None,
+                transports: tuple[str, ...] = TRANSPORTS) -> dict:
     """``bench loop --driver can402``: the loop figures of the infant-can workcell doing its CAN
-    I/O (14 axes, 4 buses) against sim-can in another process at ``period_s``, next to the
-    mock-device loop run in the same session (``bench.loop``, at its 1 kHz). Default settings
-    only: gc frozen, no SCHED_FIFO (pinned at FIFO priority the loop starves sim-can on a 2-core
-    machine)."""
+    I/O (14 axes, 4 buses) against sim-can in another process at ``period_s`` (the shipped 2 ms),
+    over each of ``transports``, next to the mock-device loop run in the same session
+    (``bench.loop``, at its 1 kHz). Default settings only: gc frozen, no SCHED_FIFO (pinned at
+    FIFO priority the loop starves sim-can on a 2-core machine)."""
     from . import bench
     from .bench_zenoh import _loop_figures, _run_bridge
 
     mock = bench.loop(seconds=seconds, modes=modes)     # at its own 1 kHz (its watchdogs are 3 ms: it faults at 5 ms)
+    out: dict = {"period_s": period_s, "mock": mock}
     with tempfile.TemporaryDirectory(prefix="bench-loop-can-") as tmp:
         work = pathlib.Path(tmp)
-        cfg = work / "infant-can-bench.toml"
-        cfg.write_text(workcell_text(free_ports(4), period_s))
-        sim = SimCanProcess(cfg, work)
-        try:
-            bridge, runner, stats = _run_bridge(cfg, seconds, False)
-            run = _loop_figures(bridge, runner, stats)
-        finally:
-            sim_stats = sim.stop()
-    return {"period_s": period_s, "mock": mock, "can402": {"default": run},
-            "sim_can": {k: sim_stats.get(k) for k in ("frames", "elapsed_s")},
-            "note": "mock: the infant workcell on mock devices (bench loop, 1 kHz); can402: the infant-can "
-                    "workcell against sim-can in another process (python-can-remote on 127.0.0.1) at period_s, "
-                    "the same machine and session; no SCHED_FIFO"}
+        for transport in transports:
+            cfg = work / f"infant-can-bench-{transport}.toml"
+            cfg.write_text(workcell_text(free_ports(4), period_s, transport=transport))
+            sim = SimCanProcess(cfg, work)
+            try:
+                bridge, runner, stats = _run_bridge(cfg, seconds, False)
+                run = _loop_figures(bridge, runner, stats)
+            finally:
+                sim_stats = sim.stop()
+            out[f"can402_{transport}"] = {"default": run, "sim_can": {k: sim_stats.get(k) for k in ("frames", "elapsed_s")}}
+    out["note"] = ("mock: the infant workcell on mock devices (bench loop, 1 kHz); can402_loopback / can402_remote: "
+                   "the infant-can workcell against sim-can in another process on 127.0.0.1 at period_s, over "
+                   "sim-can's loopback transport and over python-can-remote, the same machine and session; the "
+                   "bench's watchdogs (50 ms, 10 SYNCs, overrun_fault_count 100); no SCHED_FIFO")
+    return out

@@ -1073,9 +1073,9 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
             err(f"can.buses[{j}].channel", f"can.buses[{channels[key]}] already uses {b.interface} channel "
                 f"{b.channel!r}", b.channel)
         channels.setdefault(key, j)
-        if b.interface == "remote":
+        if b.interface in ("remote", "loopback"):
             try:
-                can402.remote_port(b.channel)
+                (can402.remote_port if b.interface == "remote" else can402.loopback_port)(b.channel)
             except ValueError as exc:
                 err(f"can.buses[{j}].channel", str(exc), b.channel)
     owner: dict[str, str] = {}

@@ -19,7 +19,12 @@ driver's blocking set-up runs. ``run_forever`` serves on the real clock, one thr
 wakes on a frame or when a heartbeat is due.
 
 ``SimCanServer`` is ``teleop-bridge sim-can``: the drives in their own process, the way real
-drives are separate devices. A bus with ``interface = "remote"`` (channel
+drives are separate devices. A bus with ``interface = "loopback"`` (channel
+``tcp://127.0.0.1:PORT``) is a ``sim_backends.can_loopback.LoopbackServerBus`` listening on
+127.0.0.1:PORT: the drives sit on it, a client's frames reach the drives and every other client,
+and the drives' answers leave in one write per client once the frames that came in are handled
+(a cycle's RPDOs and SYNC come in one write from the driver: ``drivers.can402.loopback``). A bus
+with ``interface = "remote"`` (channel
 ``ws://127.0.0.1:PORT/``) is a python-can ``virtual`` bus of this process that the drives sit on,
 served by a python-can-remote ``RemoteServer`` bound to 127.0.0.1:PORT: one listening port per
 bus, all in this one process, because a RemoteServer serves exactly one channel (its own
@@ -47,7 +52,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 from drivers.can402 import protocol as P
-from drivers.can402.settings import remote_port
+from drivers.can402.settings import loopback_port, remote_port
 from sim_backends.inject import split_at
 from sim_backends.servo import servo_step
 
@@ -307,7 +312,8 @@ class SimDrive:
 
 
 class SimCanNetwork:
-    """Simulated drives on their buses. ``buses``: name -> (interface, channel); ``drives``:
+    """Simulated drives on their buses. ``buses``: name -> (interface, channel), or a bus object
+    already open (a ``LoopbackServerBus``); ``drives``:
     (bus name, SimDrive). Frames other than the drives' (a driver's, a fuzzer's) are ignored by
     the nodes they are not for."""
 
@@ -316,7 +322,8 @@ class SimCanNetwork:
 
         self.clock = clock
         self._can = can
-        self.buses = {name: can.Bus(interface=iface, channel=ch) for name, (iface, ch) in buses.items()}
+        self.buses = {name: can.Bus(interface=spec[0], channel=spec[1]) if isinstance(spec, tuple) else spec
+                      for name, spec in buses.items()}
         self.drives: dict[str, list[SimDrive]] = {name: [] for name in buses}
         self._lock = threading.Lock()
         for bus, d in drives:
@@ -442,8 +449,8 @@ class SimCanNetwork:
 
 def network_for(wc, clock=None, bandwidth_hz: float | None = None, buses: dict | None = None) -> SimCanNetwork:
     """Simulated drives for every ``can402`` robot of a validated workcell, at the joints of its
-    placement (or zero), on the workcell's buses (``buses``: name -> (interface, channel) to
-    override, e.g. a remote server's virtual bus)."""
+    placement (or zero), on the workcell's buses (``buses``: name -> (interface, channel), or an
+    open bus, to override, e.g. a remote server's virtual bus or a loopback server bus)."""
     from bridge import assemble as A
 
     scene = A.build_scene(wc)
@@ -536,6 +543,7 @@ class SimCanServer:
         self.wc, self.log = wc, log
         used = {a.bus for r in wc.robots if r.device.driver == "can402" for a in r.device.axes}
         self.ports: dict[str, int] = {}
+        self._loopback: set[str] = set()
         override = {}
         for j, b in enumerate(wc.can.buses):
             if b.name not in used:
@@ -544,21 +552,26 @@ class SimCanServer:
             if b.interface == "remote":
                 self.ports[b.name] = remote_port(b.channel)
                 override[b.name] = ("virtual", f"sim-can/{b.name}/{os.getpid()}")
+            elif b.interface == "loopback":
+                self.ports[b.name] = loopback_port(b.channel)
+                self._loopback.add(b.name)
             elif b.interface == "socketcan" and b.channel.startswith("vcan"):
                 pass
             elif b.interface == "virtual":
                 raise SimCanSetupError(f"{where}.interface", f"bus {b.name!r}: a virtual bus exists in one process "
                                        "only, a bridge in another could not reach it: give it interface = \"remote\" "
-                                       "and channel = \"ws://127.0.0.1:PORT/\"")
+                                       "and channel = \"ws://127.0.0.1:PORT/\", or interface = \"loopback\" and "
+                                       "channel = \"tcp://127.0.0.1:PORT\"")
             else:
                 raise SimCanSetupError(f"{where}.interface", f"bus {b.name!r} is {b.interface} channel {b.channel!r}: "
-                                       "sim-can puts simulated drives only on interface = \"remote\" "
-                                       "(ws://127.0.0.1:PORT/) or a SocketCAN vcan*, never on a bus that may carry "
-                                       "real drives")
+                                       "sim-can puts simulated drives only on interface = \"loopback\" "
+                                       "(tcp://127.0.0.1:PORT), \"remote\" (ws://127.0.0.1:PORT/) or a SocketCAN "
+                                       "vcan*, never on a bus that may carry real drives")
         self._override = override
         self._bandwidth = bandwidth_hz
         self.net: SimCanNetwork | None = None
         self.servers: dict[str, object] = {}
+        self.loopbacks: dict[str, object] = {}
         self._server_threads: list[threading.Thread] = []
         self.injections: list[dict] = []
         self.ignored_injections = 0
@@ -581,22 +594,28 @@ class SimCanServer:
                              + ", ".join(f"{b}:{n}" for b, n in sorted(drives)))
 
     def open(self) -> None:
-        """Bind every remote bus's port on 127.0.0.1, then put the drives on their buses."""
-        from can_remote import RemoteServer
+        """Bind every remote and loopback bus's port on 127.0.0.1, then put the drives on their buses."""
+        from sim_backends.can_loopback import LoopbackServerBus
 
-        logging.getLogger("can_remote").setLevel(logging.WARNING)
         buses = {j: b for j, b in enumerate(self.wc.can.buses) if b.name in self.ports}
+        override: dict = dict(self._override)
         try:
             for j, b in buses.items():
                 port = self.ports[b.name]
                 try:
+                    if b.name in self._loopback:
+                        override[b.name] = self.loopbacks[b.name] = LoopbackServerBus(port, b.name)
+                        continue
+                    from can_remote import RemoteServer
+
+                    logging.getLogger("can_remote").setLevel(logging.WARNING)
                     srv = RemoteServer("127.0.0.1", port, interface="virtual", channel=self._override[b.name][1])
                 except OSError as exc:
                     raise SimCanSetupError(f"can.buses[{j}].channel", f"bus {b.name!r}: cannot listen on "
                                            f"127.0.0.1:{port}: {exc.strerror or exc}") from None
                 self.servers[b.name] = srv
             try:
-                self.net = network_for(self.wc, bandwidth_hz=self._bandwidth, buses=self._override)
+                self.net = network_for(self.wc, bandwidth_hz=self._bandwidth, buses=override)
             except Exception as exc:      # a vcan interface that is not there (OSError, can.CanError)
                 raise SimCanSetupError("can.buses", f"cannot open the drives' buses: {type(exc).__name__}: "
                                        f"{exc}") from None
@@ -608,10 +627,11 @@ class SimCanServer:
                                   daemon=True)
             th.start()
             self._server_threads.append(th)
-        where = [f"{name} on ws://127.0.0.1:{self.ports[name]}/" if name in self.ports else
+        where = [f"{name} on tcp://127.0.0.1:{self.ports[name]} (loopback)" if name in self._loopback else
+                 f"{name} on ws://127.0.0.1:{self.ports[name]}/ (python-can-remote)" if name in self.ports else
                  f"{name} on socketcan {dict((b.name, b.channel) for b in self.wc.can.buses)[name]}"
                  for name in self.net.buses]
-        self.log("buses: " + ", ".join(where) + " (python-can-remote, bound to 127.0.0.1 only)")
+        self.log("buses: " + ", ".join(where) + " (bound to 127.0.0.1 only)")
 
     def close(self) -> None:
         """Close every client's websocket, stop the servers and the buses (idempotent)."""
@@ -627,6 +647,8 @@ class SimCanServer:
             srv.server_close()
         self.servers.clear()
         self._server_threads.clear()
+        for lb in self.loopbacks.values():
+            lb.shutdown()              # every client's connection closed (idempotent)
         if self.net is not None:
             net, self.net = self.net, None
             net.close()
@@ -716,7 +738,7 @@ class SimCanServer:
         return self.stats()
 
     def _clients(self) -> dict[str, int]:
-        return {name: len(srv.clients) for name, srv in self.servers.items()}
+        return {name: len(srv.clients) for name, srv in {**self.servers, **self.loopbacks}.items()}
 
     def _status(self) -> str:
         states: dict[str, int] = {}

@@ -1,15 +1,16 @@
 """The bridge and the simulated CiA 402 drives (`teleop-bridge sim-can`) as two processes, over
-python-can-remote websockets on 127.0.0.1: the infant peg transfer end to end on the real clock,
-faults injected in the sim-can process and caught by the bridge, and sim-can's errors and exit.
+sim-can's loopback transport on 127.0.0.1 (the shipped file's buses): the infant peg transfer end
+to end on the real clock, faults injected in the sim-can process and caught by the bridge, and
+sim-can's errors and exit.
 
 Timing on these shared 2-core VMs (the bridge, sim-can and the test compete for two cores with
-other jobs, load 4-5): the runs use a 5 ms period (the longest the can402 driver serves; at the
-shipped file's 2 ms `bench loop --driver can402` overran 21 % of its cycles and faulted), 50 ms
-watchdogs (the schema's cap), a TPDO budget of 10 SYNCs (50 ms; 3 on a real bus), 100 ms drive
-heartbeat timeouts and no velocity PDO (14 frames fewer per cycle). In trials at 5 ms a TPDO
-round arrived three or more cycles late a few times in 2000 cycles (once 12 cycles, 60 ms),
-which the default budget of 3 rightly calls a FAULT. No SCHED_FIFO: a FIFO bridge pinned to a
-CPU would starve sim-can's threads on that CPU."""
+other jobs): the runs use the shipped 2 ms period (over python-can-remote, one websocket message
+per frame, 2 ms did not hold here and the runs used 5 ms; the loopback transport sends a cycle's
+frames in one write), but the watchdogs at the schema's cap, 50 ms (the shipped 6 ms faulted
+twice in two runs here on one late TPDO round, in the first second, with another job loading the
+machine), a TPDO budget of 10 SYNCs (3 on a real bus), 100 ms drive heartbeat timeouts and no
+velocity PDO (14 frames fewer per cycle). No SCHED_FIFO: a FIFO bridge pinned to a CPU would
+starve sim-can's threads on that CPU."""
 import json
 import os
 import pathlib
@@ -37,16 +38,17 @@ SIM_CAN_REAL_CLOCK = pytest.mark.skipif(not os.environ.get("TELEOP_BRIDGE_SIM_CA
 from drivers.can402 import protocol as P  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-# the bench's workcell (bench_can.LOOSE: 5 ms, 50 ms watchdogs, 10 SYNCs, 100 ms heartbeats) with
-# the velocity PDO off: 14 frames fewer per cycle through sim-can
+# the bench's workcell (bench_can.LOOSE: 50 ms watchdogs, 10 SYNCs, 100 ms heartbeats) at the
+# shipped 2 ms, with the velocity PDO off: 14 frames fewer per cycle through sim-can
 SLOWER = {"velocity_pdo = true": "velocity_pdo = false"}
 ONE_TRANSFER = {"transfers = 3": "transfers = 1"}
+PERIOD_S = 0.002                # the shipped file's
 
 
 def _workcell(folder, extra=None, ports=None) -> tuple[pathlib.Path, list[int]]:
     ports = ports or free_ports(4)
     path = folder / "infant-can-variant.toml"
-    path.write_text(workcell_text(ports, 0.005, {**SLOWER, **(extra or {})}))
+    path.write_text(workcell_text(ports, PERIOD_S, {**SLOWER, **(extra or {})}))
     return path, ports
 
 
@@ -95,11 +97,11 @@ def test_infant_peg_transfer_end_to_end_on_sim_can(tmp_path):
     c = s["constraints"]
     entry = max(c[f"{side}/entry_sphere"]["max_violation_mm"] for side in ("left", "right"))
     planes = max(v["max_violation_mm"] for k, v in c.items() if "/cuboid/" in k)
-    # simulated time at 1 ms: 0.05 and 0.014 mm (0.015 mm entry at 5 ms). Here a 5 ms period, the
-    # servo model integrated on the real clock in another process, a websocket each way, and
-    # overruns (70-130 in trials, load 4-5): the entry spheres were crossed by 0.31 mm, the walls
-    # by 0.011 mm. Bounds: 0.5 mm (the plain VFI's leak on hardware in the paper) and 0.1 mm.
-    assert entry <= 0.5 and planes <= 0.1, (entry, planes)
+    # simulated time at 1 ms: 0.05 and 0.014 mm. Here the shipped 2 ms, the servo model integrated
+    # on the real clock in another process, and overruns (100-170 in 7500 cycles in trials, another
+    # job loading the machine): the entry spheres were crossed by 0.025-0.063 mm, the walls by 0.0
+    # in three runs (over python-can-remote at 5 ms: 0.31 and 0.011 mm). Bounds: 0.25 and 0.05 mm.
+    assert entry <= 0.25 and planes <= 0.05, (entry, planes)
     # the operators really pressed: shafts at the entry-sphere boundary, tips at the walls
     assert min(c[f"{side}/entry_sphere"]["max_distance_mm"] for side in ("left", "right")) > 1.9
     assert min(v["min_distance_mm"] for k, v in c.items() if "/cuboid/" in k) < 0.5
@@ -280,8 +282,8 @@ def test_sim_can_errors_are_one_line_with_an_exit_status(tmp_path):
         f"127.0.0.1:{ports[1]}: Address already in use")
     # a virtual bus cannot be shared with another process: exit 3
     (tmp_path / "virtual").mkdir()
-    first_bus = ('interface = "remote"            # sim-can on this machine; the lab: "socketcan"\n'
-                 'channel = "ws://127.0.0.1:54701/"')
+    first_bus = ('interface = "loopback"          # sim-can on this machine; the lab: "socketcan"\n'
+                 'channel = "tcp://127.0.0.1:54701"')
     virt, _ = _workcell(tmp_path / "virtual", {first_bus: 'interface = "virtual"\nchannel = "x"'},
                         ports=[54701, *ports[1:]])
     p = _cli(tmp_path, "sim-can", "--config", str(virt), "--duration", "1")
@@ -289,10 +291,10 @@ def test_sim_can_errors_are_one_line_with_an_exit_status(tmp_path):
         in p.stderr, p.stderr
     # a bad channel URL: the file's validation, exit 3
     (tmp_path / "bad").mkdir()
-    bad = shipped_variant(tmp_path / "bad", "infant-can", {"ws://127.0.0.1:54702/": "ws://192.168.1.5:54702/"})
+    bad = shipped_variant(tmp_path / "bad", "infant-can", {"tcp://127.0.0.1:54702": "tcp://192.168.1.5:54702"})
     p = _cli(tmp_path, "sim-can", "--config", str(bad), "--duration", "1")
-    assert p.returncode == 3 and "can.buses[1].channel: expected ws://127.0.0.1:PORT/" in p.stderr, p.stderr
-    assert "found 'ws://192.168.1.5:54702/'" in p.stderr
+    assert p.returncode == 3 and "can.buses[1].channel: expected tcp://127.0.0.1:PORT" in p.stderr, p.stderr
+    assert "found 'tcp://192.168.1.5:54702'" in p.stderr
     # a bad --inject: exit 2, naming the flag; a drive that is not served: exit 2
     p = _cli(tmp_path, "sim-can", "--config", str(cfg), "--inject", "left-a:1:explode")
     assert p.returncode == 2 and "argument --inject: expected BUS:NODE:WHAT" in p.stderr, p.stderr
@@ -308,7 +310,7 @@ def test_a_bridge_without_sim_can_says_so_in_one_line(tmp_path):
     rc, s, err = _bridge_run(tmp_path, cfg, 1.0)
     assert time.monotonic() - t0 < 60
     assert rc == 4, err
-    want = (f"bus left-a: cannot open remote channel 'ws://127.0.0.1:{ports[0]}/': nothing listens there (is "
+    want = (f"bus left-a: cannot open loopback channel 'tcp://127.0.0.1:{ports[0]}': nothing listens there (is "
             "teleop-bridge sim-can running on this workcell file?)")
     assert want in err, err
     assert s["final_state"] == "FAULT"

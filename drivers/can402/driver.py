@@ -77,11 +77,23 @@ class _Link:
         self.burst = 0
         self.lost: str | None = None
         self._message = None
+        self._batched = spec.interface == "loopback"     # a cycle's frames leave in one write (flush)
+        self._streamed = spec.interface in ("remote", "loopback")
 
     def open(self) -> None:
         import can
 
         self._message = can.Message
+        if self.spec.interface == "loopback":
+            from .loopback import LoopbackBus
+
+            try:
+                self.bus = LoopbackBus(self.spec.channel, connect_timeout=REMOTE_OPEN_TIMEOUT_S,
+                                       io_timeout=REMOTE_IO_TIMEOUT_S)
+            except (can.CanError, ValueError) as exc:
+                raise CanSetupError(f"bus {self.name}: cannot open loopback channel {self.spec.channel!r}: "
+                                    f"{exc}") from None
+            return
         if self.spec.interface == "remote":
             self.bus = self._open_remote(can)
             self._bound_io(self.bus)
@@ -144,18 +156,43 @@ class _Link:
         if self.lost is not None:
             raise ConnectionError(self.lost)
         try:
-            self.bus.send(self._message(arbitration_id=cob_id, data=data, is_extended_id=False))
+            if self._batched:
+                self.bus.send_frame(cob_id, data)
+            else:
+                self.bus.send(self._message(arbitration_id=cob_id, data=data, is_extended_id=False))
         except Exception as exc:
-            if self.spec.interface == "remote":
-                # a websocket send that failed or timed out may have sent part of a frame: the
+            if self._streamed:
+                # a stream send that failed or timed out may have sent part of a frame: the
                 # stream is unusable, and the next send must not wait again
                 self.lost = f"send failed: {type(exc).__name__}: {exc or 'timed out'}"
+            raise
+
+    def hold(self) -> None:
+        """A loopback bus keeps the next sends for one write at ``flush``; others send at once."""
+        if self._batched and self.lost is None:
+            self.bus.hold()
+
+    def flush(self) -> None:
+        if not self._batched:
+            return
+        if self.lost is not None:
+            raise ConnectionError(self.lost)
+        try:
+            self.bus.flush()
+        except Exception as exc:
+            self.lost = f"send failed: {type(exc).__name__}: {exc or 'timed out'}"
             raise
 
     def drain(self) -> list:
         out = []
         if self.lost is not None:
             return out
+        if self._batched:
+            try:
+                return self.bus.drain()
+            except Exception as exc:   # the connection closed or failed
+                self.lost = f"receive failed: {type(exc).__name__}: {exc}"
+                return out
         recv = self.bus.recv
         while True:
             try:
@@ -565,6 +602,8 @@ class Can402Slave(SlaveDevice):
         """Every axis its RPDO, then one SYNC per bus."""
         what = ""
         try:
+            for link in self.links.values():
+                link.hold()
             for ax in self.axes:
                 what = f"RPDO1 to {ax.label}"
                 ax.link.send(P.RPDO1_BASE + ax.node, P.encode_rpdo(ax.controlword, ax.target))
@@ -573,6 +612,9 @@ class Can402Slave(SlaveDevice):
                 what = f"SYNC on bus {link.name}"
                 link.send(P.SYNC_ID, b"")
                 self.syncs_sent += 1
+            for link in self.links.values():
+                what = f"RPDOs and SYNC on bus {link.name}"
+                link.flush()
         except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue)
             self._trip(f"{what}: send failed: {exc}")
             raise RuntimeError(self._fault) from None

@@ -36,32 +36,48 @@ BusName = Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_.-]{0,31}$",
                                description="a letter, then letters, digits, _ . - (at most 32)")]
 
 
-REMOTE_HOST = "127.0.0.1"           # interface "remote": python-can-remote on this machine only
+REMOTE_HOST = "127.0.0.1"           # interfaces "remote" and "loopback": this machine only
 _REMOTE_URL = re.compile(r"ws://127\.0\.0\.1:([0-9]{1,5})/?")
+_LOOPBACK_URL = re.compile(r"tcp://127\.0\.0\.1:([0-9]{1,5})")
+
+
+def _port(url: re.Pattern, channel: str, expected: str) -> int:
+    m = url.fullmatch(channel)
+    port = int(m.group(1)) if m else 0
+    if not 1 <= port <= 65535:
+        raise ValueError(f"expected {expected}")
+    return port
 
 
 def remote_port(channel: str) -> int:
     """The TCP port of a ``remote`` bus's channel, ``ws://127.0.0.1:PORT/``; otherwise ValueError
     saying what is expected (not what was found) (the transport of ``teleop-bridge sim-can`` stays on this machine:
     no other host, no TLS, no path)."""
-    m = _REMOTE_URL.fullmatch(channel)
-    port = int(m.group(1)) if m else 0
-    if not 1 <= port <= 65535:
-        raise ValueError(f"expected ws://{REMOTE_HOST}:PORT/ with PORT in 1-65535 (python-can-remote on this "
-                         "machine, e.g. teleop-bridge sim-can)")
-    return port
+    return _port(_REMOTE_URL, channel, f"ws://{REMOTE_HOST}:PORT/ with PORT in 1-65535 (python-can-remote on this "
+                 "machine, e.g. teleop-bridge sim-can)")
+
+
+def loopback_port(channel: str) -> int:
+    """The TCP port of a ``loopback`` bus's channel, ``tcp://127.0.0.1:PORT``; otherwise
+    ValueError saying what is expected (the transport stays on this machine)."""
+    return _port(_LOOPBACK_URL, channel, f"tcp://{REMOTE_HOST}:PORT with PORT in 1-65535 (teleop-bridge sim-can's "
+                 "loopback transport on this machine)")
 
 
 class CanBus(Strict):
     """One CAN bus (a SocketCAN interface, or a simulated bus): python-can's ``interface``,
     ``channel`` and ``bitrate``. The robot whose axes are on it is its only SYNC producer.
-    ``remote`` is python-can-remote (a websocket) to ``teleop-bridge sim-can`` on this machine:
-    the channel is ``ws://127.0.0.1:PORT/``."""
+    ``loopback`` is ``teleop-bridge sim-can``'s own transport on this machine (one TCP connection,
+    a cycle's frames in one write; ``drivers.can402.loopback``): the channel is
+    ``tcp://127.0.0.1:PORT``. ``remote`` is python-can-remote (a websocket, one message per frame)
+    to sim-can: the channel is ``ws://127.0.0.1:PORT/``."""
 
     name: BusName
-    interface: Literal["socketcan", "virtual", "remote", "pcan", "kvaser", "slcan", "ixxat", "vector"] = "socketcan"
+    interface: Literal["socketcan", "virtual", "loopback", "remote", "pcan", "kvaser", "slcan", "ixxat",
+                       "vector"] = "socketcan"
     channel: Annotated[str, Field(min_length=1, max_length=200,
-                                  description="can0; a virtual channel name; ws://127.0.0.1:PORT/ for remote")]
+                                  description="can0; a virtual channel name; tcp://127.0.0.1:PORT for loopback; "
+                                              "ws://127.0.0.1:PORT/ for remote")]
     bitrate: Literal[BITRATES] = Field(1_000_000, description="bit/s")  # type: ignore[valid-type]
 
 
@@ -75,7 +91,7 @@ class CanSection(Strict):
     state_timeout_s: Annotated[float, Field(gt=0.0, le=30.0, description="s for NMT and the 402 state walk")] = 2.0
     tpdo_missing_syncs: Annotated[int, Field(ge=1, le=10, description="SYNCs in a row without an axis's TPDO that "
                                              "are a FAULT; 3 for drives on a CAN bus, more only to try things over "
-                                             "sim-can's websockets on a loaded machine")] = 3
+                                             "sim-can on a loaded machine")] = 3
 
 
 class Can402Axis(Strict):
