@@ -378,11 +378,18 @@ def loop_can402(seconds: float = 10.0, period_s: float = SHIPPED_PERIOD_S, modes
     """``bench loop --driver can402``: the loop figures of the infant-can workcell doing its CAN
     I/O (14 axes, 4 buses) against sim-can in another process at ``period_s`` (the shipped 2 ms),
     over each of ``transports``, next to the mock-device loop run in the same session
-    (``bench.loop``, at its 1 kHz). Default settings only: gc frozen, no SCHED_FIFO (pinned at
-    FIFO priority the loop starves sim-can on a 2-core machine)."""
+    (``bench.loop``, at its 1 kHz). ``modes``: "default" (gc frozen) and, where permitted,
+    "fifo": the loop thread at SCHED_FIFO 80 with mlockall but not pinned to a CPU (pinned, on a
+    2-core machine it starves sim-can's threads on that CPU; sim-can stays SCHED_OTHER)."""
     from . import bench
     from .bench_zenoh import _loop_figures, _run_bridge
+    from .realtime import RealtimeSettings, fifo_permitted
 
+    settings = {"default": RealtimeSettings(freeze_gc=True)}
+    if fifo_permitted():
+        settings["fifo"] = RealtimeSettings(fifo_priority=80, mlockall=True, freeze_gc=True)
+    if modes is not None:
+        settings = {k: v for k, v in settings.items() if k in modes}
     mock = bench.loop(seconds=seconds, modes=modes)     # at its own 1 kHz (its watchdogs are 3 ms: it faults at 5 ms)
     out: dict = {"period_s": period_s, "mock": mock}
     with tempfile.TemporaryDirectory(prefix="bench-loop-can-") as tmp:
@@ -390,15 +397,19 @@ def loop_can402(seconds: float = 10.0, period_s: float = SHIPPED_PERIOD_S, modes
         for transport in transports:
             cfg = work / f"infant-can-bench-{transport}.toml"
             cfg.write_text(workcell_text(free_ports(4), period_s, transport=transport))
-            sim = SimCanProcess(cfg, work)
-            try:
-                bridge, runner, stats = _run_bridge(cfg, seconds, False)
-                run = _loop_figures(bridge, runner, stats)
-            finally:
-                sim_stats = sim.stop()
-            out[f"can402_{transport}"] = {"default": run, "sim_can": {k: sim_stats.get(k) for k in ("frames", "elapsed_s")}}
+            res: dict = {}
+            for mode, rt in settings.items():
+                sim = SimCanProcess(cfg, work)
+                try:
+                    bridge, runner, stats = _run_bridge(cfg, seconds, False, rt)
+                    res[mode] = _loop_figures(bridge, runner, stats)
+                finally:
+                    sim_stats = sim.stop()
+                res[mode]["sim_can"] = {k: sim_stats.get(k) for k in ("frames", "elapsed_s")}
+            out[f"can402_{transport}"] = res
     out["note"] = ("mock: the infant workcell on mock devices (bench loop, 1 kHz); can402_loopback / can402_remote: "
                    "the infant-can workcell against sim-can in another process on 127.0.0.1 at period_s, over "
                    "sim-can's loopback transport and over python-can-remote, the same machine and session; the "
-                   "bench's watchdogs (50 ms, 10 SYNCs, overrun_fault_count 100); no SCHED_FIFO")
+                   "bench's watchdogs (50 ms, 10 SYNCs, overrun_fault_count 100); fifo: the loop thread at FIFO 80, "
+                   "not pinned, sim-can at SCHED_OTHER")
     return out

@@ -88,7 +88,7 @@ def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> int:
     return proc.returncode
 
 
-def _run_bridge(cfg: pathlib.Path, seconds: float, realtime: bool):
+def _run_bridge(cfg: pathlib.Path, seconds: float, realtime: bool, rt=None):
     from . import assemble as A
     from . import workcell as W
     from .clock import RealClock
@@ -100,7 +100,8 @@ def _run_bridge(cfg: pathlib.Path, seconds: float, realtime: bool):
     clock = RealClock()
     system = A.build(wc, clock=clock)
     bridge = Bridge(system.scene, system.slaves, system.masters, system.pairs, system.params)
-    rt = RealtimeSettings.recommended() if realtime and fifo_permitted() else RealtimeSettings(freeze_gc=True)
+    if rt is None:
+        rt = RealtimeSettings.recommended() if realtime and fifo_permitted() else RealtimeSettings(freeze_gc=True)
     runner = Runner(bridge, LoopConfig(period_s=wc.loop.period_s, overrun_fault_count=1_000_000, realtime=rt,
                                        simulated=False), clock)
     stats = runner.run(seconds)

@@ -165,6 +165,29 @@ def test_a_dlc_above_8_on_the_wire_is_cut_to_8(served):
         sock.close()
 
 
+def test_any_bytes_on_the_wire_decode_to_well_formed_frames_and_nothing_else():
+    """4.8 MB of random bytes (200 000 records) in random chunk sizes: decoding never raises,
+    each whole record is one frame with dlc <= 8 and that many data bytes and an id inside its
+    29 bits, and a partial record waits for the rest."""
+    rng = random.Random(11)
+    blob = rng.randbytes(200_000 * L.FRAME_SIZE)
+    buf, out, i = bytearray(), [], 0
+    while i < len(blob):
+        n = rng.randrange(1, 4 * L.FRAME_SIZE)
+        buf += blob[i:i + n]
+        i += n
+        L.decode_into(buf, out)
+        assert len(buf) < L.FRAME_SIZE
+    assert len(out) == 200_000 and not buf
+    assert all(f.dlc <= 8 and len(f.data) == f.dlc and 0 <= f.arbitration_id < 1 << 29 for f in out)
+    for k in (0, 777, 199_999):                        # and each is the record it came from
+        ts, ident, dlc, data = L.FRAME.unpack_from(blob, k * L.FRAME_SIZE)
+        f = out[k]
+        assert (f.arbitration_id, f.is_error_frame, f.is_extended_id, f.is_remote_frame) == (
+            ident & L.ID_MASK, bool(ident >> 31), bool(ident >> 30 & 1), bool(ident >> 29 & 1))
+        assert f.data == data[:min(dlc, 8)]
+
+
 def test_a_bus_is_shared_every_client_sees_the_others_frames_not_its_own(served):
     a, b = L.LoopbackBus(served.url), L.LoopbackBus(served.url)
     try:
