@@ -50,7 +50,7 @@ LOOSE = {"period_s = 0.002                # 500 Hz: see the bus load above":
          "period_s = {T}\noverrun_fault_count = 100",
          "master_timeout_s = 0.006        # 3 periods": "master_timeout_s = 0.05",
          "slave_timeout_s = 0.006": "slave_timeout_s = 0.05",
-         "sdo_timeout_s = 0.5": "sdo_timeout_s = 0.5\ntpdo_missing_syncs = 10",
+         "sdo_timeout_s = 0.5": "sdo_timeout_s = 0.5\ntpdo_missing_syncs = 25",
          "heartbeat_timeout_s = 0.03": "heartbeat_timeout_s = 0.1"}
 
 
@@ -287,7 +287,7 @@ def can(seconds: float = 5.0, period_s: float = SHIPPED_PERIOD_S) -> dict:
             b["interface"], b["channel"] = "virtual", f"bench-can-{os.getpid()}-{i}"
         data["loop"]["period_s"] = period_s
         data["teleop"] = {"master_timeout_s": 0.05, "slave_timeout_s": 0.05}
-        data["can"]["tpdo_missing_syncs"] = 10
+        data["can"]["tpdo_missing_syncs"] = 25
         wc = W.parse(data, "infant-can (virtual)", base_dir=REPO / "deploy" / "configs")
         net = sim_can.network_for(wc)
         devs = _devices(wc)
@@ -410,6 +410,6 @@ def loop_can402(seconds: float = 10.0, period_s: float = SHIPPED_PERIOD_S, modes
     out["note"] = ("mock: the infant workcell on mock devices (bench loop, 1 kHz); can402_loopback / can402_remote: "
                    "the infant-can workcell against sim-can in another process on 127.0.0.1 at period_s, over "
                    "sim-can's loopback transport and over python-can-remote, the same machine and session; the "
-                   "bench's watchdogs (50 ms, 10 SYNCs, overrun_fault_count 100); fifo: the loop thread at FIFO 80, "
+                   "bench's watchdogs (50 ms, 25 SYNCs: 50 ms at 2 ms, overrun_fault_count 100); fifo: the loop thread at FIFO 80, "
                    "not pinned, sim-can at SCHED_OTHER")
     return out

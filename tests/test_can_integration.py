@@ -8,9 +8,10 @@ other jobs): the runs use the shipped 2 ms period (over python-can-remote, one w
 per frame, 2 ms did not hold here and the runs used 5 ms; the loopback transport sends a cycle's
 frames in one write), but the watchdogs at the schema's cap, 50 ms (the shipped 6 ms faulted
 twice in two runs here on one late TPDO round, in the first second, with another job loading the
-machine), a TPDO budget of 10 SYNCs (3 on a real bus), 100 ms drive heartbeat timeouts and no
-velocity PDO (14 frames fewer per cycle). No SCHED_FIFO: a FIFO bridge pinned to a CPU would
-starve sim-can's threads on that CPU."""
+machine), a TPDO budget of 25 SYNCs (50 ms at 2 ms; 3 on a real bus; at 10 SYNCs, 20 ms, one
+run in eight faulted on a late round), 100 ms drive heartbeat timeouts and no velocity PDO (14
+frames fewer per cycle). No SCHED_FIFO: a FIFO bridge pinned to a CPU would starve sim-can's
+threads on that CPU."""
 import json
 import os
 import pathlib
@@ -38,7 +39,7 @@ SIM_CAN_REAL_CLOCK = pytest.mark.skipif(not os.environ.get("TELEOP_BRIDGE_SIM_CA
 from drivers.can402 import protocol as P  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-# the bench's workcell (bench_can.LOOSE: 50 ms watchdogs, 10 SYNCs, 100 ms heartbeats) at the
+# the bench's workcell (bench_can.LOOSE: 50 ms watchdogs, 25 SYNCs, 100 ms heartbeats) at the
 # shipped 2 ms, with the velocity PDO off: 14 frames fewer per cycle through sim-can
 SLOWER = {"velocity_pdo = true": "velocity_pdo = false"}
 ONE_TRANSFER = {"transfers = 3": "transfers = 1"}
@@ -140,9 +141,9 @@ WIRE_FAULTS = [
      "0x09 (generic, temperature)", 0.1),
     ("left-a:2:following_error", "node 2 on bus left-a (joint 2): EMCY 0x8611 following error", 0.1),
     ("left-b:6:bus_off", "bus left-b: bus-off (controller error frame)", 0.1),
-    # the driver's budget (10 SYNCs) and the bridge's staleness watchdog (50 ms) are the same time
+    # the driver's budget (25 SYNCs at 2 ms) and the bridge's staleness watchdog (50 ms) are the same time
     # here: whichever counts first reports it (in tests/test_can402.py the driver's 3 SYNCs do)
-    ("left-a:3:tpdo_loss", ("node 3 on bus left-a (joint 3): no TPDO for 10 SYNCs", "joint state is"), 0.05 + 0.1),
+    ("left-a:3:tpdo_loss", ("node 3 on bus left-a (joint 3): no TPDO for 25 SYNCs", "joint state is"), 0.05 + 0.1),
     ("left-b:7:heartbeat_loss", "node 7 on bus left-b (joint 7): heartbeat lost", 0.1 + 0.1),
 ]
 

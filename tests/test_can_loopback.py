@@ -13,6 +13,7 @@ can = pytest.importorskip("can")
 
 from bridge import workcell as W  # noqa: E402
 from bridge.bench_can import free_ports  # noqa: E402
+from conftest import real_clock_retry  # noqa: E402
 from drivers.can402 import loopback as L  # noqa: E402
 from drivers.can402 import settings as S  # noqa: E402
 from sim_backends.can_loopback import LoopbackServerBus  # noqa: E402
@@ -390,6 +391,7 @@ def test_a_loopback_bus_is_tcp_on_127_0_0_1_only(channel, ok):
     assert len(e) == 1 and e[0].path == "can.buses[1].channel" and "expected tcp://127.0.0.1:PORT" in e[0].message
 
 
+@real_clock_retry()
 def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_sim_can_goes(tmp_path):
     """The shipped infant-can workcell (loopback buses) against SimCanServer in this process, the
     driver's own read and write on the real clock at 5 ms for 0.5 s: every cycle answered, the

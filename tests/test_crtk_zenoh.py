@@ -1,6 +1,7 @@
 """The crtk_zenoh driver against a plain zenoh session on loopback (what zenoh-bridge-ros2dds does:
 raw ROS 2 CDR on the topic names), with messages encoded and decoded by rosbags; rejection of bad
 samples; liveliness; stream rates; and a fuzz run through the driver into a running bridge."""
+import math
 import socket
 import time
 
@@ -360,21 +361,73 @@ def test_with_synchronised_clocks_a_sample_is_as_old_as_its_ros_stamp():
         r.close()
 
 
-def test_the_jaw_follows_the_masters_gripper_only_while_following(rig):
-    """jaw = true: jaw/servo_jp carries the command's jaw (the bridge puts the paired master's
-    gripper there while following, NaN otherwise, and then nothing is sent)."""
+def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_rate_limited(rig):
+    """jaw = true: jaw/servo_jp is the command's jaw (the paired master's gripper while following,
+    NaN otherwise) clamped to jaw_range_rad and moved at most jaw_rate_rad_s from the measured jaw
+    (jaw/measured_js): nothing before a jaw reading (it would be a jump), nothing while NaN, and
+    after a NaN it starts again from the measured jaw."""
     psm = next(d for d in rig.system.slaves if d.settings.namespace == "PSM1")
-    psm.settings = psm.settings.model_copy(update={"jaw": True})
+    psm.settings = psm.settings.model_copy(update={"jaw": True, "jaw_range_rad": (-0.2, 1.2), "jaw_rate_rad_s": 2.0})
     psm.shutdown()
     assert psm.configure().ok
     rig.listen("PSM1/jaw/servo_jp")
     time.sleep(0.2)
-    assert psm.write(1.0, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 0.3))
-    (payload,) = _wait(lambda: rig.received("PSM1/jaw/servo_jp"), "jaw/servo_jp")
-    assert TS.deserialize_cdr(payload, "sensor_msgs/msg/JointState").position.tolist() == [0.3]
-    assert psm.write(1.001, SlaveCommand(np.zeros(6), np.zeros(6), 2))          # jaw NaN: none sent
+
+    def sent():
+        return [TS.deserialize_cdr(p, "sensor_msgs/msg/JointState").position.tolist() for p in
+                rig.received("PSM1/jaw/servo_jp")]
+
+    def jaw_reading(value):
+        rig.put("PSM1/jaw/measured_js", _ros_joint_state([value]))
+        _wait(lambda: psm.read(1.0) and psm.jaw == value, "the jaw reading")
+
+    def cmd(t, jaw):
+        assert psm.write(t, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, jaw))
+
+    cmd(1.0, 0.3)                                    # no jaw reading yet: nothing (it would jump)
     time.sleep(0.1)
-    assert rig.received("PSM1/jaw/servo_jp") == []
+    assert sent() == [] and np.isnan(psm.jaw)
+    for bad in ([0.1, 0.2], [float("nan")]):        # two positions, a NaN: rejected, counted
+        n0 = psm.rej.total
+        rig.put("PSM1/jaw/measured_js", _ros_joint_state(bad))
+        _wait(lambda: psm.read(1.0) and psm.rej.total > n0, f"the rejection of {bad}")
+    assert np.isnan(psm.jaw)
+    jaw_reading(0.1)
+    cmd(1.000, 0.3)                                  # starts at the measured jaw
+    cmd(1.010, 0.3)                                  # 2 rad/s * 10 ms = 0.02 rad
+    cmd(1.020, 0.3)
+    cmd(1.520, 5.0)                                  # a 0.5 s gap counts as 10 ms; 5 rad clamps to 1.2
+    cmd(1.530, 0.3)
+    cmd(1.540, float("nan"))                         # not following: nothing, and the setpoint is forgotten
+    jaw_reading(0.9)
+    cmd(1.550, -3.0)                                 # from the measured 0.9 again, towards -0.2
+    cmd(1.560, -3.0)
+    got = []
+    t_end = time.monotonic() + 2.0
+    while len(got) < 7 and time.monotonic() < t_end:
+        got += sent()
+        time.sleep(0.01)
+    assert np.allclose([g[0] for g in got], [0.1, 0.12, 0.14, 0.16, 0.18, 0.9, 0.88], atol=1e-9), got
+
+
+def test_fuzz_the_jaw_reading_never_raises_and_only_a_valid_sample_is_the_jaw(rig):
+    """20 000 mutated and random jaw/measured_js payloads: each accepted or rejected and counted,
+    and the jaw the follower starts from is only ever a finite value of an accepted sample."""
+    psm = next(d for d in rig.system.slaves if d.settings.namespace == "PSM1")
+    psm.settings = psm.settings.model_copy(update={"jaw": True})
+    psm.shutdown()
+    assert psm.configure().ok
+    rng = np.random.default_rng(3)
+    n = 20_000
+    inbox = _mutations(rng, _ros_joint_state([0.25], t=100.0), n)
+    st = psm._jaw_js
+    st.poll_latest = lambda: next(inbox, None)
+    rej0 = psm.rej.total
+    for k in range(n):
+        psm.read(1.0 + k * 1e-3)
+        assert math.isnan(psm.jaw) or math.isfinite(psm.jaw)
+    assert st.count + psm.rej.total - rej0 == n
+    assert st.count < 0.05 * n
 
 
 def test_the_bridge_passes_the_gripper_as_jaw_only_while_following():

@@ -89,7 +89,7 @@ class CanSection(Strict):
     buses: Annotated[list[CanBus], Field(min_length=1, max_length=16)]
     sdo_timeout_s: Annotated[float, Field(gt=0.0, le=10.0, description="s per SDO request")] = 0.5
     state_timeout_s: Annotated[float, Field(gt=0.0, le=30.0, description="s for NMT and the 402 state walk")] = 2.0
-    tpdo_missing_syncs: Annotated[int, Field(ge=1, le=10, description="SYNCs in a row without an axis's TPDO that "
+    tpdo_missing_syncs: Annotated[int, Field(ge=1, le=25, description="SYNCs in a row without an axis's TPDO that "
                                              "are a FAULT; 3 for drives on a CAN bus, more only to try things over "
                                              "sim-can on a loaded machine")] = 3
 

@@ -40,6 +40,8 @@ import numpy as np
 from drivers.base import (DeviceStatus, MasterCommand, MasterDevice, MasterSnapshot, OperatingState, SlaveCommand,
                           SlaveDevice, SlaveSnapshot, register)
 
+from controllers.jaw import JawFollower
+
 from . import cdr
 from . import session as S
 from .settings import CrtkMasterSettings, CrtkSlaveSettings, ZenohSection, arm_keys, master_keys
@@ -293,6 +295,7 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         self._seq = 0
         self.setpoint = np.full(self.n_joints, np.nan)
         self.commands_sent = 0
+        self.jaw = math.nan             # rad, the last accepted jaw/measured_js (NaN: none yet)
 
     def on_configure(self) -> None:
         """Open (or share) the zenoh session and declare subscribers, publishers and the
@@ -306,6 +309,9 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         self._state_pub = self._publisher(k.state_command, servo=False)
         self._hold = self._publisher(k.hold, servo=False)
         self._jaw = self._publisher(k.jaw_servo_jp, servo=True) if self.settings.jaw else None
+        self._jaw_js = self._stream(k.jaw_measured_js) if self.settings.jaw else None
+        self.jaw = math.nan
+        self._jaw_follow = JawFollower(*self.settings.jaw_range_rad, self.settings.jaw_rate_rad_s)
         self._watch_liveliness()
 
     def on_read(self, now: float) -> SlaveSnapshot:
@@ -322,6 +328,8 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
                     self.setpoint = msg.position
             except cdr.DecodeError:
                 pass
+        if self._jaw_js is not None and (jp := self._jaw_js.poll_latest()) is not None:
+            self._take_jaw(jp, now)
         return SlaveSnapshot(self._stamp, self._position.copy(), self._velocity.copy(), self._device_state(),
                              self.is_homed, self._seq)
 
@@ -345,6 +353,21 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         self._stamp = self._bridge_time(self._js, now)
         self._seq += 1
 
+    def _take_jaw(self, payload: bytes, now: float) -> None:
+        key = self._jaw_js.key
+        try:
+            msg = cdr.JointState.decode(payload)
+        except cdr.DecodeError as exc:
+            return self.rej.reject(key, exc.reason)
+        if msg.position.shape != (1,):
+            return self.rej.reject(key, f"{msg.position.size} positions for the jaw (1)")
+        jaw = float(msg.position[0])
+        if not math.isfinite(jaw):
+            return self.rej.reject(key, "non-finite")
+        if not self._fresh_stamp(self._jaw_js, msg.header, now):
+            return
+        self.jaw = jaw
+
     def on_write(self, now: float, command: SlaveCommand) -> None:
         pos = np.asarray(command.position, float)
         vel = np.asarray(command.velocity, float) if self.settings.velocity_feedforward else np.zeros(0)
@@ -355,8 +378,10 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
             header.frame_id = f"src {command.source_stamp:.9f}"
         self._servo.put(cdr.JointState(header, [], pos, vel).encode())
         self.commands_sent += 1
-        if self._jaw is not None and math.isfinite(command.jaw):
-            self._jaw.put(cdr.JointState(header, [], np.array([command.jaw]), np.zeros(0)).encode())
+        if self._jaw is not None:
+            jaw = self._jaw_follow.step(command.jaw, self.jaw, now)
+            if jaw is not None:
+                self._jaw.put(cdr.JointState(header, [], np.array([jaw]), np.zeros(0)).encode())
 
     def on_request_state(self, command: str) -> None:
         if command == "enable":

@@ -13,10 +13,11 @@ only presence check.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from drivers.base import register_settings
 from drivers.settings import DriverSettings, Strict
@@ -58,8 +59,10 @@ class ZenohSection(Strict):
 class CrtkSlaveSettings(DriverSettings):
     """``driver = "crtk_zenoh"``: a CRTK arm (a dVRK PSM) over zenoh. Reads ``measured_js``,
     ``setpoint_js``, ``operating_state``; sends ``servo_jp`` (position, and velocity as
-    feed-forward), ``state_command``, ``hold``, and with ``jaw = true`` ``jaw/servo_jp``: the
-    paired master's gripper angle (rad, as it comes) while following. ``placement`` in the workcell is used only by
+    feed-forward), ``state_command``, ``hold``, and with ``jaw = true`` reads ``jaw/measured_js``
+    and sends ``jaw/servo_jp``: the paired master's gripper angle (rad) clamped to
+    ``jaw_range_rad`` and rate-limited to ``jaw_rate_rad_s``, starting from the measured jaw (no
+    jump; no jaw setpoint before a jaw reading), while following. ``placement`` in the workcell is used only by
     ``teleop-bridge sim-dvrk`` (the fake dVRK's initial joints)."""
 
     period_range_s: ClassVar[tuple[float, float]] = CRTK_PERIOD_RANGE_S
@@ -70,10 +73,22 @@ class CrtkSlaveSettings(DriverSettings):
     prefix: Prefix = ""
     liveliness: bool = True
     jaw: bool = False
+    jaw_range_rad: tuple[Annotated[float, Field(ge=-3.2, le=3.2)], Annotated[float, Field(ge=-3.2, le=3.2)]] = \
+        Field((-0.698, 1.396), description="rad, [lo, hi]: the jaw setpoint is the gripper clamped to it (default: the "
+              "PSM jaw's joint limits)")
+    jaw_rate_rad_s: Annotated[float, Field(gt=0.0, le=20.0, description="rad/s: the jaw setpoint moves at most this "
+                                           "fast towards the gripper, from the measured jaw")] = 2.0 * math.pi
     velocity_feedforward: bool = True
     home_timeout_s: Annotated[float, Field(gt=0.0, le=120.0)] = 20.0
     latency_probe: bool = Field(False, description="bench only: servo_jp's frame_id carries the stamp of the "
                                 "master sample it follows (`src SEC.NSEC`)")
+
+    @field_validator("jaw_range_rad")
+    @classmethod
+    def _jaw_range_ordered(cls, v):
+        if not v[0] < v[1]:
+            raise ValueError(f"expected [lo, hi] with lo < hi, found [{v[0]}, {v[1]}]")
+        return v
 
 
 class CrtkMasterSettings(DriverSettings):
