@@ -4,8 +4,10 @@ zenoh I/O against the fake dVRK (``teleop-bridge sim-dvrk``) in another process,
 End to end: the fake stamps each MTM ``measured_cp`` with its clock (``time.time()``) when it
 publishes it; the bridge (``latency_probe = true``) names, in each PSM ``servo_jp``, the stamp of
 the master sample that setpoint follows; the fake takes the difference when the setpoint arrives.
-Both ends are one clock (one machine). A servo_jp arrival is when the fake's loop polled it, so a
-figure includes up to one fake period (1 ms) of polling delay. ``lost``: master samples published
+Both ends are one clock (one machine). ``end_to_end_us``: the servo_jp's arrival is when zenoh
+delivered it to the fake's process (a callback that reads only the header's stamps);
+``end_to_end_polled_us``: when the fake's 1 kHz loop polled it (up to one fake period later, the
+fake's own delay, not the bridge's; the figure this bench reported before). ``lost``: master samples published
 while following, between the first and the last one a setpoint named, that no setpoint named.
 """
 from __future__ import annotations
@@ -119,17 +121,33 @@ def _loop_figures(bridge, runner, stats) -> dict:
             "faults": [f"{e.source}: {e.message}" for e in bridge.events if e.level == "fault"]}
 
 
-def _end_to_end(fake_stats: dict) -> dict:
-    probe = fake_stats.get("probe", {})
+def _latencies(entries, delivered: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(latency us, source stamps) of every servo_jp that names its master sample."""
     arrivals, sources = [], []
-    for entry in probe.get("servo_jp", {}).values():
-        a, src = np.array(entry.get("arrival_s", [])), np.array(entry.get("source_s", []))
+    for entry in entries:
+        e = entry.get("delivered", {}) if delivered else entry
+        a, src = np.array(e.get("arrival_s", [])), np.array(e.get("source_s", []))
         keep = src > 0.0
         arrivals.append(a[keep])
         sources.append(src[keep])
     a = np.concatenate(arrivals) if arrivals else np.zeros(0)
     src = np.concatenate(sources) if sources else np.zeros(0)
-    lat = (a - src) * 1e6
+    return (a - src) * 1e6, src
+
+
+def _pcts(lat: np.ndarray) -> dict | None:
+    return ({"median": round(float(np.median(lat)), 1), "p99": round(float(np.percentile(lat, 99)), 1),
+             "max": round(float(lat.max()), 1)} if lat.size else None)
+
+
+def _end_to_end(fake_stats: dict) -> dict:
+    """``end_to_end_us``: master sample stamp to the servo_jp naming it, delivered to the fake
+    dVRK process (zenoh's delivery, not the fake's loop); ``end_to_end_polled_us``: the same to
+    when the fake's 1 kHz loop took it (up to one of its periods later)."""
+    probe = fake_stats.get("probe", {})
+    entries = list(probe.get("servo_jp", {}).values())
+    lat, src = _latencies(entries, delivered=True)
+    polled, _ = _latencies(entries, delivered=False)
     published = []
     for entry in probe.get("measured_cp", {}).values():
         published.append(np.array(entry.get("stamp_s", [])))
@@ -140,10 +158,7 @@ def _end_to_end(fake_stats: dict) -> dict:
             st = np.round(stamps, 9)
             window = st[(st >= src.min()) & (st <= src.max())]
             lost += int(sum(1 for x in window.tolist() if x not in named))
-    out = {"samples": int(lat.size), "lost": lost,
-           "end_to_end_us": ({"median": round(float(np.median(lat)), 1), "p99": round(float(np.percentile(lat, 99)), 1),
-                              "max": round(float(lat.max()), 1)} if lat.size else None)}
-    return out
+    return {"samples": int(lat.size), "lost": lost, "end_to_end_us": _pcts(lat), "end_to_end_polled_us": _pcts(polled)}
 
 
 def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False) -> dict:

@@ -297,6 +297,23 @@ def source_stamp(header: cdr.Header) -> float:
     return 0.0
 
 
+_HEADER = struct.Struct("<4xiII")       # CDR encapsulation, then std_msgs/Header: sec, nanosec, frame_id length
+
+
+def header_stamps(payload: bytes) -> tuple[float, float]:
+    """A JointState payload's header stamp (s) and the ``src`` stamp of its frame_id (0.0 if none),
+    read without decoding the rest; ValueError or struct.error if it is too short."""
+    sec, nsec, n = _HEADER.unpack_from(payload)
+    stamp = sec + nsec * 1e-9
+    if n < 6 or len(payload) < _HEADER.size + n:
+        return stamp, 0.0
+    frame = payload[_HEADER.size:_HEADER.size + n - 1]
+    if not frame.startswith(b"src "):
+        return stamp, 0.0
+    v = float(frame[4:])
+    return stamp, (v if math.isfinite(v) and v > 0.0 else 0.0)
+
+
 class _Stream:
     """A published key: drop / freeze switches, the last payload (for freeze), a counter."""
 
@@ -490,6 +507,10 @@ class FakeArm(_Device):
         self._sp_velocity = np.zeros(self.n)
         self._nan = np.full(self.n, np.nan)
         self.probe = Probe(3, probe_capacity)   # arrival time, header stamp, source stamp of each servo_jp
+        # the same, with the arrival taken when zenoh delivers it (a callback that only reads the
+        # header), not when the loop polls it: the latency probe without this loop's own period
+        self.arrival_probe = Probe(3, probe_capacity)
+        self._arrival_sub = None
 
     def open(self, z) -> None:
         import zenoh
@@ -498,10 +519,21 @@ class FakeArm(_Device):
         for st in self.streams.values():
             st.pub = z.declare_publisher(st.key)
         self.subs["servo_jp"] = z.declare_subscriber(k.servo_jp, zenoh.handlers.RingChannel(SERVO_QUEUE))
+        self._arrival_sub = z.declare_subscriber(k.servo_jp, self._on_servo_arrival)
         self.subs["state_command"] = z.declare_subscriber(k.state_command, zenoh.handlers.RingChannel(COMMAND_QUEUE))
         self.subs["hold"] = z.declare_subscriber(k.hold, zenoh.handlers.RingChannel(COMMAND_QUEUE))
         if self.settings.jaw:
             self.subs["jaw/servo_jp"] = z.declare_subscriber(k.jaw_servo_jp, zenoh.handlers.RingChannel(SERVO_QUEUE))
+
+    def _on_servo_arrival(self, sample) -> None:
+        """On a zenoh thread, for the latency probe only: the arrival time and the header's
+        stamps (a few microseconds; the sample itself is taken by the loop from its ring)."""
+        t = time.time()
+        try:
+            stamp, source = header_stamps(sample.payload.to_bytes())
+        except Exception:           # not a JointState: the loop counts it when it decodes it
+            return
+        self.arrival_probe.add(t, stamp, source)
 
     def on_state_change(self, now: float | None) -> None:
         want = self.crtk.enabled
@@ -1172,6 +1204,13 @@ class FakeDvrk:
             if raw:
                 entry["arrival_s"], entry["stamp_s"], entry["source_s"] = (arrival.tolist(), stamp.tolist(),
                                                                            source.tolist())
+            arrival, stamp, source = a.arrival_probe.values()
+            entry["delivered"] = {"count": a.arrival_probe.count,
+                                  "from_master_sample_us": _percentiles_us((arrival - source)[source > 0.0]),
+                                  "note": "arrival = time.time() when zenoh delivered it (a callback that reads "
+                                          "only the header)"}
+            if raw:
+                entry["delivered"].update(arrival_s=arrival.tolist(), stamp_s=stamp.tolist(), source_s=source.tolist())
             probe["servo_jp"][a.full_namespace] = entry
         for m in self.masters:
             stamp, put = m.probe.values()

@@ -180,6 +180,27 @@ def _servo(fake, ns: str, target: np.ndarray, seconds: float) -> float:
 
 
 # ------------------------------------------------------------------------------ one fake process
+@pytest.mark.parametrize("frame_id, stamp, source", [
+    ("src 1765432100.123456789", 1765432100.5, 1765432100.123456789), ("", 12.25, 0.0), ("src nan", 3.0, 0.0),
+    ("src -1", 3.0, 0.0), ("base", 7.0, 0.0), ("src 5", 7.0, 5.0)])
+def test_the_delivery_probe_reads_the_header_stamps_of_a_ros_joint_state(frame_id, stamp, source):
+    """header_stamps (the fake's delivery-time probe) against a rosbags-encoded JointState."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from sim_backends.fake_dvrk import header_stamps
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T, H = ts.types["sensor_msgs/msg/JointState"], ts.types["std_msgs/msg/Header"]
+    sec = int(stamp)
+    msg = T(header=H(stamp=ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9)),
+                     frame_id=frame_id), name=["a"], position=np.array([1.0]), velocity=np.array([], float),
+            effort=np.array([], float))
+    got = header_stamps(bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/JointState")))
+    assert got[0] == pytest.approx(stamp, abs=1e-9) and got[1] == pytest.approx(source, abs=1e-9)
+    with pytest.raises(Exception):
+        header_stamps(b"\x00\x01\x00\x00garbage")
+
+
 def test_a_liveliness_token_per_device(fake):
     found = fake.wait_for(lambda: _tokens(fake.z) >= DEVICES and _tokens(fake.z), 10.0, "the four tokens")
     assert found == DEVICES
@@ -338,6 +359,11 @@ def test_sigterm_exits_0_within_2_s_with_the_stats(fake):
     assert sj["count"] == len(sj["arrival_s"]) > 300
     src = probe["servo_jp"]["PSM2"]
     assert src["count"] == 1 and src["source_s"][0] > 0.0 and 0.0 < src["from_master_sample_us"]["max"] < 1e6
+    # the delivery-time probe saw the same samples (the truncated one in neither), with the same stamps
+    assert sj["delivered"]["count"] == sj["count"] and len(sj["delivered"]["arrival_s"]) == len(sj["arrival_s"])
+    d2 = src["delivered"]
+    assert d2["count"] == 1 and d2["source_s"] == src["source_s"] and d2["stamp_s"] == src["stamp_s"]
+    assert abs(d2["arrival_s"][0] - src["arrival_s"][0]) < 0.05
     assert s["devices"]["PSM2"]["ignored"] == {"servo_jp: DISABLED": 1}
     cp = probe["measured_cp"]["MTMR"]
     assert cp["count"] == s["devices"]["MTMR"]["published"]["measured_cp"]
