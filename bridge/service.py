@@ -187,32 +187,32 @@ class Service:
         return EXIT_OK
 
     def close(self) -> None:
+        """Close everything that was opened, in order; one that raises is reported on stderr and
+        never stops the next (the events file is always closed)."""
         if self.recorder is not None:   # after the shutdown event: the file ends with it
-            try:
-                self.recorder.close()
-            except Exception as exc:
-                print(f"teleop-bridge: closing the recording: {exc}", file=sys.stderr)
+            _close_reporting("the recording", self.recorder.close)
             self.recorder = None
             if self.bridge is not None:
                 self.bridge.drain_posted()   # an error met while the writer drained at close
         if self.monitor is not None:   # after the shutdown event: its liveliness token goes last
-            try:
-                self.monitor.close()
-            except Exception as exc:
-                print(f"teleop-bridge: closing the monitoring publisher: {exc}", file=sys.stderr)
+            _close_reporting("the monitoring publisher", self.monitor.close)
             self.monitor = None
         if self.zenoh_server is not None:
-            self.zenoh_server.close()
+            _close_reporting("the operator queryables", self.zenoh_server.close)
             self.zenoh_server = None
         if self._zenoh is not None:
-            self._zenoh.release()
+            _close_reporting("the zenoh session", self._zenoh.release)
             self._zenoh = None
         for out in self.outputs:
-            try:
-                out.close()
-            except Exception as exc:   # a recorder that cannot close must not stop the others
-                print(f"teleop-bridge: closing {type(out).__name__}: {exc}", file=sys.stderr)
-        self.notifier.close()
+            _close_reporting(type(out).__name__, out.close)
+        _close_reporting("the systemd notifier", self.notifier.close)
+
+
+def _close_reporting(what: str, close: Callable[[], object]) -> None:
+    try:
+        close()
+    except Exception as exc:
+        print(f"teleop-bridge: closing {what}: {type(exc).__name__}: {exc}", file=sys.stderr)
 
 
 def serve(config: str, out: str | None, log_format: str, use_console: bool,

@@ -887,3 +887,33 @@ def test_serve_records_each_start_when_the_workcell_says_so(tmp_path, where):
     got = [e["code"] for e in rec.events]
     assert got[-1] == "shutdown" and "stop_requested" in got and "service" in got
     assert rec.name == wc.name and Code.RECORDER_ERROR not in codes
+
+
+def test_close_goes_on_past_a_part_that_raises_and_always_closes_the_events_file(tmp_path, capsys):
+    """Review: a zenoh session whose release raised left the events file open. Each part that
+    raises is named on stderr and the next ones are still closed."""
+    from bridge.service import Service
+
+    wc = W.load(shipped_variant(tmp_path, "dvrk-priority", SLOW_REAL_CLOCK), {"realtime": True})
+    svc = Service(wc, tmp_path)
+    closed = []
+
+    class Part:
+        def __init__(self, name, fail):
+            self.name, self.fail = name, fail
+
+        def close(self):
+            closed.append(self.name)
+            if self.fail:
+                raise RuntimeError(f"{self.name} broke")
+        release = close
+
+    svc.monitor, svc.zenoh_server, svc._zenoh = Part("monitor", True), Part("server", True), Part("session", True)
+    svc.outputs.insert(0, Part("first output", True))
+    svc.close()
+    assert closed == ["monitor", "server", "session", "first output"]
+    assert svc.events_file._closed and svc.events_file.file.closed
+    err = capsys.readouterr().err
+    for what in ("the monitoring publisher: RuntimeError: monitor broke", "the operator queryables: RuntimeError",
+                 "the zenoh session: RuntimeError: session broke", "Part: RuntimeError: first output broke"):
+        assert f"teleop-bridge: closing {what}" in err, err
