@@ -378,6 +378,9 @@ class Bridge:
         if self._disable_requested:
             self._disable_requested = False
             self._enable_requested = False
+            # DISABLED is not FAULT: the reason is history (the events keep it), and a driver's
+            # errors while disabled are reported again (they are not while a fault is latched)
+            self.fault_reason = None
             self.safe_state(TeleopState.DISABLED)
             self._request_all("disable")
             self.emit(Level.INFO, "bridge", Code.DISABLED, "teleoperation disabled by request")

@@ -368,6 +368,26 @@ def test_disable_by_request_holds_everything_and_keeps_the_watchdogs_quiet():
     assert b.fault_reason is None
 
 
+def test_a_disable_from_fault_clears_the_reason_and_driver_errors_are_reported_again():
+    """Review: after a FAULT an operator's disable left the fault reason latched: the status still
+    said `fault` while DISABLED, and a driver's read errors were no longer reported (they are
+    held back only while a fault is latched)."""
+    b, runner, slaves, masters = _quick_bridge()
+    s = _Stepper(b, runner)
+    s.until(lambda: _following(b))
+    b.fault("bridge", Code.OVERRUN_STORM, "test fault")
+    s.step(2)
+    assert b.state is TeleopState.FAULT and b.telemetry()["fault"] == "bridge: test fault"
+    b.disable()
+    s.step(1)
+    assert b.state is TeleopState.DISABLED and b.fault_reason is None and b.telemetry()["fault"] is None
+    n0 = len(b.events)
+    _wrap_read(masters[0], lambda real, now: (_ for _ in ()).throw(RuntimeError("decoder bug")))
+    s.step(3)
+    raised = [e for e in b.events[n0:] if e.code is Code.DRIVER_EXCEPTION]
+    assert raised and "read raised RuntimeError: decoder bug" in raised[0].message
+
+
 def _wrap_master(m, fn):
     real = m.on_read
     m.on_read = lambda now: fn(real(now), now)
