@@ -38,7 +38,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _workcell_text(port: int, period_s: float) -> str:
+def _workcell_text(port: int, period_s: float, align: bool = False) -> str:
+    """The shipped dvrk-zenoh file on ``port`` at ``period_s`` with the bench's watchdogs and the
+    latency probe; ``align``: the loop's phase locked to MTML's stream (``[loop] align_to``, with
+    the clocks declared synchronised: one machine, one clock)."""
     text = (REPO / "deploy" / "configs" / "dvrk-zenoh.toml").read_text()
     T = period_s
     for old, new in (('connect = ["tcp/127.0.0.1:7447"]', f'connect = ["tcp/127.0.0.1:{port}"]'),
@@ -51,6 +54,9 @@ def _workcell_text(port: int, period_s: float) -> str:
         if old not in text:
             raise RuntimeError(f"deploy/configs/dvrk-zenoh.toml changed: {old!r} not found")
         text = text.replace(old, new)
+    if align:
+        text = text.replace("[zenoh]\n", "[zenoh]\nclocks_synchronized = true\n", 1)
+        text = text.replace("[loop]\n", '[loop]\nalign_to = "MTML"\n', 1)
     return text
 
 
@@ -105,6 +111,7 @@ def _run_bridge(cfg: pathlib.Path, seconds: float, realtime: bool, rt=None):
     if rt is None:
         rt = RealtimeSettings.recommended() if realtime and fifo_permitted() else RealtimeSettings(freeze_gc=True)
     runner = Runner(bridge, LoopConfig(period_s=wc.loop.period_s, overrun_fault_count=1_000_000, realtime=rt,
+                                       align_to=wc.loop.align_to, align_age_s=wc.loop.align_age_s,
                                        simulated=False), clock)
     stats = runner.run(seconds)
     return bridge, runner, stats
@@ -171,20 +178,27 @@ def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False
 
     codec = codec_benchmark(1.0)
     publish = publish_benchmark()
+    runs = {}
     with tempfile.TemporaryDirectory(prefix="bench-zenoh-") as tmp:
-        work = pathlib.Path(tmp)
-        port = _free_port()
-        cfg = work / "dvrk-zenoh-bench.toml"
-        cfg.write_text(_workcell_text(port, period_s))
-        fake = _Fake(cfg, port, work, seconds)
-        try:
-            bridge, runner, stats = _run_bridge(cfg, seconds, realtime)
-        finally:
-            fake_stats = fake.stop()
-    out = {"seconds": seconds, "period_s": period_s, **_end_to_end(fake_stats),
-           "codec_us": codec, "publish": publish, "bridge_loop": _loop_figures(bridge, runner, stats),
-           "fake_loop": fake_stats.get("loop")}
-    return out
+        for align in (False, True):
+            work = pathlib.Path(tmp) / ("aligned" if align else "shipped")
+            work.mkdir()
+            port = _free_port()
+            cfg = work / "dvrk-zenoh-bench.toml"
+            cfg.write_text(_workcell_text(port, period_s, align))
+            fake = _Fake(cfg, port, work, seconds)
+            try:
+                bridge, runner, stats = _run_bridge(cfg, seconds, realtime)
+            finally:
+                fake_stats = fake.stop()
+            runs[align] = {**_end_to_end(fake_stats), "bridge_loop": _loop_figures(bridge, runner, stats),
+                           "fake_loop": fake_stats.get("loop")}
+            if runner.phase_lock is not None:
+                runs[align]["phase_lock"] = runner.phase_lock.summary()
+    return {"seconds": seconds, "period_s": period_s, **runs[False], "codec_us": codec, "publish": publish,
+            "aligned": runs[True],
+            "note": "top level: the shipped dvrk-zenoh file (the loop's phase free); aligned: the same with "
+                    "[loop] align_to = \"MTML\" and [zenoh] clocks_synchronized = true, run next in the same session"}
 
 
 def loop_crtk_zenoh(seconds: float = 10.0, period_s: float = 0.001, modes: tuple[str, ...] | None = None) -> dict:

@@ -19,6 +19,7 @@ from typing import Callable, Sequence
 from drivers.base import MasterCommand
 
 from .clock import RealClock, SimClock
+from .phase import PhaseLock
 from .events import Code, Level
 from .realtime import RealtimeSettings, apply as apply_realtime
 from .scheduler import Scheduler
@@ -36,6 +37,8 @@ class LoopConfig:
     overrun_fault_count: int = 10
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
     simulated: bool = True
+    align_to: str | None = None         # a master's name: the phase follows its stream (bridge.phase)
+    align_age_s: float = 0.0004
 
 
 class Runner:
@@ -52,6 +55,15 @@ class Runner:
         self.scheduler = Scheduler(self.clock, loop.period_s, loop.overrun_fault_count,
                                    stats_capacity=200_000)
         self.scheduler.on_overrun_storm = bridge.on_overrun_storm
+        self.phase_lock: PhaseLock | None = None
+        self._align_pair = None
+        if loop.align_to is not None:
+            pair = next((pr for pr in bridge.pairs if pr.master.name == loop.align_to), None)
+            if pair is None:
+                raise ValueError(f"loop.align_to: no pair with master {loop.align_to!r}")
+            self.phase_lock = PhaseLock(loop.period_s, loop.align_age_s)
+            self.scheduler.phase_shift = self.phase_lock.shift
+            self._align_pair = pair
         self.applied = None
         self.applied_settings: dict = {}
         self.t_start = None
@@ -64,6 +76,8 @@ class Runner:
         s = self.scheduler.stats.summary()
         out["loop"] = {"cycles": s["cycles"], "overruns": s["overruns"], "lateness_us": s["lateness_us"],
                        "phases_us": s["phases_us"], "settings": self.applied_settings}
+        if self.phase_lock is not None:
+            out["loop"]["phase_lock"] = self.phase_lock.summary()
         return out
 
     def run(self, duration: float | None, actions=(), progress: Callable[[float, float], None] | None = None,
@@ -110,6 +124,9 @@ class Runner:
         self.t_start = t0
         next_progress = [progress_every_s]
         stats_ref = self.scheduler
+        lock, align = self.phase_lock, self._align_pair
+        last_seq = [-1]
+        wall = time.time
 
         def step(k: int, now: float) -> bool:
             el = now - t0
@@ -120,8 +137,15 @@ class Runner:
                 _run_command(b, commands.popleft())
             # read(); update(); write(); publish(): each phase timed by name (update laps its own)
             lap = stats_ref.stats.lap
+            w0 = wall() if lock is not None else 0.0
             b.read(k, now)
             lap("read")
+            if lock is not None:
+                snap = align.snap
+                if snap is not None and snap.seq != last_seq[0] and snap.source_stamp > 0.0:
+                    last_seq[0] = snap.seq
+                    # its age when this cycle's read began (synchronised clocks: a workcell rule)
+                    lock.observe(w0 - snap.source_stamp)
             b.update(lap)
             b.write()
             lap("write")

@@ -39,7 +39,7 @@ def loop_config(wc: W.Workcell) -> LoopConfig:
     else:
         rt = RealtimeSettings()
     return LoopConfig(period_s=lp.period_s, overrun_fault_count=lp.overrun_fault_count, realtime=rt,
-                      simulated=not wc.realtime)
+                      simulated=not wc.realtime, align_to=lp.align_to, align_age_s=lp.align_age_s)
 
 
 def run_workcell(wc: W.Workcell, progress=None, on_event=None, stop=None, monitor_session=None,

@@ -204,6 +204,9 @@ class Scheduler:
         self.stats = CycleStats(self.stats_capacity)
         self.on_overrun_storm: Callable[[int], None] = _no_storm_handler
         self.t0: float | None = None   # clock time of slot 0 of the last run
+        # after each cycle: a move of every later deadline (s, negative: earlier), e.g. a
+        # PhaseLock's; bounded here to 10 % of the period per cycle whatever it returns
+        self.phase_shift: Callable[[], float] | None = None
 
     def run(self, step: Step, *, cycles: int | None = None, duration: float | None = None,
             should_stop: Callable[[], bool] | None = None) -> CycleStats:
@@ -219,6 +222,8 @@ class Scheduler:
         max_slots = math.inf if duration is None else max(0, math.ceil(duration / period - _GRID_TOL))
         max_cycles = math.inf if cycles is None else cycles
         storm_at = self.overrun_fault_count or 0
+        phase_shift = self.phase_shift
+        max_shift = 0.1 * period
 
         t0 = self.t0 = clock.now()
         k = 0
@@ -242,6 +247,11 @@ class Scheduler:
             else:
                 stats.note_on_time()
                 k += 1
+            if phase_shift is not None:
+                d = phase_shift()
+                if d == d and d != 0.0:                    # (not NaN)
+                    t0 += max(-max_shift, min(max_shift, d))
+                    self.t0 = t0
             if keep is False:
                 break
         return stats

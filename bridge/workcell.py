@@ -78,6 +78,13 @@ class LoopSection(Strict):
     period_s: Annotated[float, Field(ge=1e-4, le=0.1, description="s; must suit every driver")] = 0.001
     overrun_fault_count: Annotated[int, Field(ge=1, le=100, description="overruns in a row that fault")] = 10
     realtime: RealtimeSection | None = None
+    align_to: Annotated[str, Field(min_length=1, max_length=64, description=(
+        "a master's name: the loop's phase follows that master's stream, so that each read comes "
+        "align_age_s after a sample's stamp (bridge/phase.py); needs a crtk_zenoh master and [zenoh] "
+        "clocks_synchronized = true"))] | None = None
+    align_age_s: Annotated[float, Field(gt=0.0, le=0.05, description=(
+        "s: the age of the master's newest sample at the read that align_to aims at (the transport "
+        "plus a margin for its jitter); less than the period"))] = 0.0004
 
 
 class ControllerSection(Strict):
@@ -864,6 +871,23 @@ def check(wc: Workcell) -> list[Issue]:
         v = getattr(wc.teleop, key)
         if v < TIMEOUT_MIN_PERIODS * T - 1e-12:
             err(f"teleop.{key}", f"expected at least {TIMEOUT_MIN_PERIODS} periods ({TIMEOUT_MIN_PERIODS * T:g} s)", v)
+    # --- the loop's phase locked to a master's stream
+    if wc.loop.align_to is not None:
+        m = next((m for m in wc.masters if m.name == wc.loop.align_to), None)
+        if m is None:
+            err("loop.align_to", f"no master {wc.loop.align_to!r}; masters: "
+                f"{', '.join(x.name for x in wc.masters) or 'none'}", wc.loop.align_to)
+        elif m.device.driver != "crtk_zenoh":
+            err("loop.align_to", f"master {m.name!r} is {m.device.driver}: only a crtk_zenoh master's samples carry "
+                "the stamp the phase lock measures", wc.loop.align_to)
+        elif wc.zenoh is None or not wc.zenoh.clocks_synchronized:
+            err("loop.align_to", "needs [zenoh] clocks_synchronized = true: without synchronised clocks a sample's "
+                "age, which the phase lock measures, is unknown", wc.loop.align_to)
+        elif not wc.realtime:
+            err("loop.align_to", "needs realtime = true (a stream's phase exists on the real clock only)",
+                wc.loop.align_to)
+        if wc.loop.align_age_s >= T:
+            err("loop.align_age_s", f"expected less than the period ({T:g} s)", wc.loop.align_age_s)
     # --- realtime
     rt = wc.loop.realtime
     if rt is not None and rt.cpu is not None:

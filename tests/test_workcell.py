@@ -104,7 +104,7 @@ ROT_MIRROR = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]
 BAD = [
     ("unknown-top-key", "dvrk-priority", _set("colour", 1), "colour", "unknown key"),
     ("unknown-key-lists-known", "dvrk-priority", _set("loop.perod_s", 0.001), "loop.perod_s",
-     "unknown key; expected one of overrun_fault_count, period_s, realtime"),
+     "unknown key; expected one of align_age_s, align_to, overrun_fault_count, period_s, realtime"),
     ("old-key-cycles", "dvrk-priority", _set("teleop.master_timeout_cycles", 1000), "teleop.master_timeout_cycles",
      "unknown key"),
     ("string-for-number", "dvrk-priority", _set("loop.period_s", "fast"), "loop.period_s", "expected a number"),
