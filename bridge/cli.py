@@ -719,7 +719,7 @@ def _name_arg(text: str) -> str:
 # the flags each bench takes (any other, given with a value other than its default, is a usage
 # error: a flag silently ignored, e.g. `bench loop --driver can402 --mode default` running FIFO)
 _BENCH_FLAGS = {
-    "controller": {"steps"}, "soak": {"minutes"}, "record": {"seconds", "rounds"}, "zenoh": {"seconds"},
+    "controller": {"steps"}, "soak": {"minutes"}, "record": {"seconds", "rounds"}, "zenoh": {"seconds", "mode"},
     "can": {"seconds"}, "gil": {"seconds", "switch_interval"},
     "loop": {"driver", "telemetry", "no_align", "rounds", "mode", "switch_interval", "seconds"},
     "loop-device": {"driver", "mode", "seconds"},   # loop --driver crtk_zenoh|can402
@@ -754,7 +754,10 @@ def _bench(args) -> int:
     elif args.what == "zenoh":
         from .bench_zenoh import zenoh
 
-        out = zenoh(seconds=args.seconds)
+        if modes is not None and len(modes) != 1:
+            print("teleop-bridge: bench zenoh: give one --mode (default or fifo)", file=sys.stderr)
+            return EXIT_USAGE
+        out = zenoh(seconds=args.seconds, realtime=modes == ("fifo",))
     elif args.what == "can":
         from .bench_can import can
 
@@ -855,7 +858,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="loop --telemetry: rounds of off/on, alternating (default 1); record: runs without and "
                         "with recording, each (default 3)")
     b.add_argument("--mode", action="append", choices=["default", "fifo"],
-                   help="loop: only these (default: default, and fifo where permitted)")
+                   help="loop: only these (default: default, and fifo where permitted); zenoh: fifo runs the "
+                        "bridge's loop at SCHED_FIFO (default: default)")
     b.add_argument("--switch-interval", type=_float_arg("seconds", "expected seconds", "expected seconds in [1e-6, 0.1]",
                                                         lambda v: 1e-6 <= v <= 0.1),
                    help="loop, gil: sys.setswitchinterval for the bench (Python's default 0.005)")

@@ -37,3 +37,15 @@ def test_loop_with_a_driver_passes_mode_on(driver, mod, name, monkeypatch, capsy
     monkeypatch.setattr(importlib.import_module(mod), name, lambda **k: got.update(k) or {})
     assert cli.main(["bench", "loop", "--driver", driver, "--mode", "default", "--seconds", "1"]) == 0
     assert got.get("modes") == ("default",), got
+
+
+def test_bench_zenoh_takes_one_mode_and_passes_fifo_on_as_realtime(monkeypatch, capsys):
+    import bridge.bench_zenoh as BZ
+
+    got = []
+    monkeypatch.setattr(BZ, "zenoh", lambda **k: got.append(k) or {})
+    assert cli.main(["bench", "zenoh", "--mode", "fifo", "--seconds", "1"]) == 0
+    assert cli.main(["bench", "zenoh", "--seconds", "1"]) == 0
+    assert [g["realtime"] for g in got] == [True, False]
+    assert cli.main(["bench", "zenoh", "--mode", "fifo", "--mode", "default"]) == 2
+    assert "give one --mode" in capsys.readouterr().err
