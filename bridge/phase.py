@@ -10,14 +10,17 @@ comes ``target_age_s`` after the sample's stamp: the transport plus a margin for
 
 The estimate is the circular mean of the ages of ``window`` new samples (the age is periodic in
 the period: a read just before an arrival sees the previous sample one period older). When it is
-more than ``deadband_s`` from the target, the correction (the shorter way round, at most half a
-period) is applied as a slew: at most ``max_slew_s`` per cycle (default 2 % of the period), so a
+more than ``deadband_s`` from the target, and the ages are concentrated (resultant length at
+least ``MIN_CONCENTRATION``: a stream whose rate is not the loop's has no phase to lock to, and
+is left alone), the correction (the shorter way round, at most half a period) is applied as a slew: at most ``max_slew_s`` per cycle (default 2 % of the period), so a
 cycle is never shorter or longer than the period by more than that; ages seen during a slew are
 not used. The scheduler asks ``shift()`` once per cycle. Pure arithmetic, no clock of its own.
 """
 from __future__ import annotations
 
 import math
+
+MIN_CONCENTRATION = 0.7     # the circular mean is acted on only when the ages are this concentrated
 
 
 class PhaseLock:
@@ -44,6 +47,8 @@ class PhaseLock:
         self.adjustments = 0           # corrections decided
         self.age_s = math.nan          # the last estimate (circular mean), s
         self.ignored = 0               # ages outside [0, 10 periods): a clock or stamp problem
+        self.concentration = math.nan  # the last window's resultant length
+        self.unlocked_windows = 0      # windows with no phase to lock to (concentration too low)
 
     def observe(self, age_s: float) -> None:
         """The age (s) of a new sample at the read that took it."""
@@ -59,9 +64,15 @@ class PhaseLock:
         if self._n < self.window:
             return
         mean = math.atan2(self._s, self._c) % (2.0 * math.pi) / self._w    # in [0, period)
+        self.concentration = math.hypot(self._s, self._c) / self._n      # 1: one phase; ~0: none
         self._c = self._s = 0.0
         self._n = 0
         self.age_s = mean
+        if self.concentration < MIN_CONCENTRATION:
+            # the ages are spread over the period: the stream's rate is not the loop's (or it is
+            # too jittery), there is no phase to lock to; moving would only hunt (review F6)
+            self.unlocked_windows += 1
+            return
         half = 0.5 * self.period
         err = (mean - self.target + half) % self.period - half                # in [-T/2, T/2)
         if abs(err) > self.deadband:
@@ -82,4 +93,5 @@ class PhaseLock:
         return {"target_age_us": round(self.target * 1e6, 1),
                 "age_us": None if math.isnan(self.age_s) else round(self.age_s * 1e6, 1),
                 "adjustments": self.adjustments, "shifted_us": round(self.shifted_s * 1e6, 1),
-                "ignored": self.ignored}
+                "ignored": self.ignored, "unlocked_windows": self.unlocked_windows,
+                "concentration": None if math.isnan(self.concentration) else round(self.concentration, 3)}

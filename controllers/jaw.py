@@ -4,7 +4,9 @@ where the jaw is measured to be (no jump when following starts or resumes after 
 ``JawFollower.step(gripper, measured, now)`` returns the jaw setpoint to send, or None (send
 nothing): None while the gripper is NaN (the pair is not following: the follower forgets its
 setpoint, so the next start begins from the measured jaw again), and None until a finite jaw
-reading is there to start from. Each step moves at most ``rate * dt`` towards the clamped
+reading is there to start from (the caller passes NaN for a reading that is not fresh). The start
+is the reading clamped to the range (a reading outside it by more than a little is the caller's
+to reject: a jump to the range's edge is at most that little). Each step moves at most ``rate * dt`` towards the clamped
 gripper, with dt the time since the last setpoint, at most ``max_dt`` (a pause of the loop does
 not turn into a large step). Pure: no I/O, no clock of its own.
 """
@@ -36,7 +38,7 @@ class JawFollower:
         if not math.isfinite(self.setpoint):
             if not math.isfinite(measured):
                 return None                # nothing to start from: a jump otherwise
-            self.setpoint, self._t = float(measured), now
+            self.setpoint, self._t = min(max(float(measured), self.lo), self.hi), now
         dt = now - self._t
         dt = self.max_dt if not dt <= self.max_dt else max(dt, 0.0)
         limit = self.rate * dt

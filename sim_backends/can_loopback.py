@@ -20,6 +20,7 @@ from collections import deque
 from drivers.can402.loopback import FRAME_SIZE, HELLO, HOST, RECV_CHUNK, bound_io, decode_into, encode
 
 HELLO_TIMEOUT_S = 1.0
+MAX_BACKLOG = 1 << 18          # bytes waiting for a client (about 11 000 frames) before it is dropped
 
 
 class _Client:
@@ -29,6 +30,7 @@ class _Client:
         self.rx = bytearray()
         self.tx = bytearray()
         self.t_open = time.monotonic()
+        self.stuck_since: float | None = None     # a send left bytes waiting since then
 
 
 class LoopbackServerBus:
@@ -52,7 +54,7 @@ class LoopbackServerBus:
         self._closed = False
         self.frames_in = 0
         self.frames_out = 0
-        self.dropped: list[str] = []
+        self.dropped: deque = deque(maxlen=100)    # the last clients dropped, and why
 
     @property
     def clients(self) -> list:
@@ -68,15 +70,32 @@ class LoopbackServerBus:
             self.frames_out += 1
 
     def _flush(self) -> None:
+        """Each client what it has waiting, without blocking: a client that does not take it
+        keeps the rest (in order) and is dropped once it has been stuck for ``io_timeout`` s or
+        holds more than MAX_BACKLOG bytes; it never holds up the bus for the others (review F2)."""
+        now = time.monotonic()
         with self._lock:
             pending = [(c, bytes(c.tx)) for c in self._clients if c.tx]
             for c, _ in pending:
                 c.tx.clear()
         for c, data in pending:
             try:
-                c.sock.sendall(data)
+                sent = c.sock.send(data, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                sent = 0
             except OSError as exc:
-                self._drop(c, f"send failed: {type(exc).__name__}: {exc or 'timed out'}")
+                self._drop(c, f"send failed: {type(exc).__name__}: {exc}")
+                continue
+            if sent == len(data):
+                c.stuck_since = None
+                continue
+            with self._lock:
+                c.tx[:0] = data[sent:]          # ahead of anything queued meanwhile
+                backlog = len(c.tx)
+            if c.stuck_since is None:
+                c.stuck_since = now
+            elif now - c.stuck_since > self.io_timeout or backlog > MAX_BACKLOG:
+                self._drop(c, f"not reading: {backlog} bytes waiting for {now - c.stuck_since:.3f} s")
 
     # -- in
     def recv(self, timeout: float | None = None):
@@ -90,8 +109,9 @@ class LoopbackServerBus:
         while True:
             left = None if t_end is None else max(t_end - time.monotonic(), 0.0)
             socks = [self._listener] + [c.sock for c in self._clients]
+            backed_up = [c.sock for c in self._clients if c.stuck_since is not None]
             try:
-                ready, _, _ = select.select(socks, [], [], left)
+                ready, writable, _ = select.select(socks, backed_up, [], left)
             except (OSError, ValueError):
                 if self._closed:
                     return None
@@ -104,6 +124,8 @@ class LoopbackServerBus:
                     if c is not None:
                         self._read(c)
             self._expire_hellos()
+            if writable:
+                self._flush()
             if self._inq:
                 self._flush()          # frames passed on between clients
                 return self._inq.popleft()

@@ -303,6 +303,8 @@ _HEADER = struct.Struct("<4xiII")       # CDR encapsulation, then std_msgs/Heade
 def header_stamps(payload: bytes) -> tuple[float, float]:
     """A JointState payload's header stamp (s) and the ``src`` stamp of its frame_id (0.0 if none),
     read without decoding the rest; ValueError or struct.error if it is too short."""
+    if payload[:2] != b"\x00\x01":
+        raise ValueError("not little-endian CDR")
     sec, nsec, n = _HEADER.unpack_from(payload)
     stamp = sec + nsec * 1e-9
     if n < 6 or len(payload) < _HEADER.size + n:

@@ -7,14 +7,16 @@ import socket
 import threading
 import time
 
+import numpy as np
 import pytest
 
 can = pytest.importorskip("can")
 
 from bridge import workcell as W  # noqa: E402
-from bridge.bench_can import free_ports  # noqa: E402
+from bridge.bench_can import free_ports, workcell_text  # noqa: E402
 from conftest import real_clock_retry  # noqa: E402
 from drivers.can402 import loopback as L  # noqa: E402
+from drivers.can402 import protocol as P  # noqa: E402
 from drivers.can402 import settings as S  # noqa: E402
 from sim_backends.can_loopback import LoopbackServerBus  # noqa: E402
 
@@ -116,12 +118,12 @@ def test_a_held_cycle_leaves_in_one_write_at_flush(served):
         time.sleep(0.05)
         assert served.got == []              # held: nothing on the wire yet
         writes = []
-        real = bus.socket.sendall
+        real = bus.socket
         bus.socket = _Spy(bus.socket, writes)
         bus.flush()
         assert served.wait(lambda: len(served.got) == 45)
         assert writes == [45 * L.FRAME_SIZE]
-        bus.socket = real.__self__
+        bus.socket = real
         bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))   # not held: at once
         assert served.wait(lambda: len(served.got) == 46)
     finally:
@@ -132,9 +134,9 @@ class _Spy:
     def __init__(self, sock, writes):
         self._sock, self._writes = sock, writes
 
-    def sendall(self, data):
+    def send(self, data, *flags):
         self._writes.append(len(data))
-        return self._sock.sendall(data)
+        return self._sock.send(data, *flags)
 
     def __getattr__(self, name):
         return getattr(self._sock, name)
@@ -397,12 +399,8 @@ def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_
     driver's own read and write on the real clock at 5 ms for 0.5 s: every cycle answered, the
     drives follow a commanded motion; then sim-can closes: FAULT naming the bus within 3 cycles,
     every axis told to quick-stop."""
-    import numpy as np
-
     from bridge import assemble as A
-    from bridge.bench_can import workcell_text
     from drivers.base import SlaveCommand
-    from drivers.can402 import protocol as P
     from sim_backends.sim_can import SimCanServer
 
     cfg = tmp_path / "infant-can.toml"
@@ -455,3 +453,106 @@ def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_
         for d in devs:
             d.shutdown()
         srv.close()
+
+
+def _in_process_sim_can(tmp_path):
+    from bridge import assemble as A
+    from sim_backends.sim_can import SimCanServer
+
+    cfg = tmp_path / "infant-can.toml"
+    cfg.write_text(workcell_text(free_ports(4), 0.005))
+    wc = W.load(cfg)
+    srv = SimCanServer(wc, log=lambda text: None)
+    srv.open()
+    stop = threading.Event()
+    th = threading.Thread(target=srv.serve, kwargs={"duration": 30.0, "should_stop": lambda: stop.is_set()},
+                          daemon=True)
+    th.start()
+    devs = A.build(wc).slaves
+    return srv, stop, th, devs
+
+
+@real_clock_retry()
+def test_losing_one_bus_of_an_arm_still_quick_stops_the_drives_on_its_other_bus(tmp_path):
+    """Review F1: left-b (joints 5-7) is lost; the driver FAULTs and says every drive is told to
+    quick-stop. The drives on left-a (joints 1-4) must then get the quick-stop controlword and
+    their SYNC (the whole cycle used to stop at the lost bus: left-a's frames stayed held, its
+    drives OPERATION ENABLED), and nothing stays held."""
+    from drivers.base import SlaveCommand
+
+    srv, stop, th, devs = _in_process_sim_can(tmp_path)
+    try:
+        d = devs[0]                       # the left arm
+        assert d.configure().ok and d.activate().ok, d.status.message
+        q = np.array([ax.to_si(ax.target) for ax in d.axes])
+        for _ in range(20):
+            now = time.monotonic()
+            d.read(now)
+            d.write(now, SlaveCommand(q, np.zeros_like(q)))
+            time.sleep(0.005)
+        assert d.fault_reason is None, d.fault_reason
+        srv.loopbacks["left-b"].close_clients()     # sim-can drops that bus's connection
+        for _ in range(40):
+            now = time.monotonic()
+            d.read(now)
+            try:
+                d.write(now, SlaveCommand(q, np.zeros_like(q)))
+            except Exception:
+                pass
+            time.sleep(0.005)
+        assert d.fault_reason is not None
+        held = len(d.links["left-a"].bus._tx)
+        drives_a = srv.net.drives["left-a"][:4]
+        cws = [dr.controlword for dr in drives_a]
+        states = [dr.state.value for dr in drives_a]
+        assert held == 0 and all(cw == P.CW_QUICK_STOP for cw in cws), \
+            (f"left-a keeps {held} bytes held that never leave (grows every cycle); its drives' controlwords "
+             f"{[hex(c) for c in cws]}, states {states}")
+    finally:
+        stop.set()
+        for dv in devs:
+            dv.shutdown()
+        srv.close()
+
+
+def test_one_client_that_stops_reading_does_not_stall_the_bus_for_the_others():
+    """Review F2: sim-can's bus passes every client's frames to every other client; it wrote to
+    each in turn with a blocking sendall, so a second client that never reads (a stuck monitor, a
+    bench tool, a paused process) stalled the bus for the bridge for about 1 s, more than its TPDO
+    watchdog. Now each client is written without blocking and one that stops reading is dropped."""
+    port = free_ports(1)[0]
+    srv = LoopbackServerBus(port, "t")
+    got, stop = [], threading.Event()
+
+    def run():
+        while not stop.is_set():
+            m = srv.recv(timeout=0.01)
+            if m is not None:
+                got.append(time.monotonic())
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    a = L.LoopbackBus(f"tcp://127.0.0.1:{port}")
+    deaf = socket.socket()
+    deaf.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    deaf.connect(("127.0.0.1", port))
+    deaf.sendall(L.HELLO)
+    deaf.recv(len(L.HELLO))
+    msg = can.Message(arbitration_id=0x201, data=bytes(6), is_extended_id=False)
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 8.0 and not srv.dropped:
+            a.hold()
+            for _ in range(45):
+                a.send(msg)
+            a.flush()
+            time.sleep(0.002)
+        time.sleep(0.2)
+        gaps = [y - x for x, y in zip(got, got[1:])]
+        assert max(gaps) < 0.05, f"the bus stalled {max(gaps):.3f} s for the bridge's frames (dropped: {srv.dropped})"
+        assert any("not reading" in d for d in srv.dropped), list(srv.dropped)
+    finally:
+        stop.set()
+        th.join(2.0)
+        a.shutdown()
+        deaf.close()
+        srv.shutdown()

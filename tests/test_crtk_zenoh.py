@@ -377,9 +377,9 @@ def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_r
         return [TS.deserialize_cdr(p, "sensor_msgs/msg/JointState").position.tolist() for p in
                 rig.received("PSM1/jaw/servo_jp")]
 
-    def jaw_reading(value):
+    def jaw_reading(value, t=1.0):
         rig.put("PSM1/jaw/measured_js", _ros_joint_state([value]))
-        _wait(lambda: psm.read(1.0) and psm.jaw == value, "the jaw reading")
+        _wait(lambda: psm.read(t) and psm.jaw == value, "the jaw reading")
 
     def cmd(t, jaw):
         assert psm.write(t, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, jaw))
@@ -399,7 +399,7 @@ def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_r
     cmd(1.520, 5.0)                                  # a 0.5 s gap counts as 10 ms; 5 rad clamps to 1.2
     cmd(1.530, 0.3)
     cmd(1.540, float("nan"))                         # not following: nothing, and the setpoint is forgotten
-    jaw_reading(0.9)
+    jaw_reading(0.9, 1.545)
     cmd(1.550, -3.0)                                 # from the measured 0.9 again, towards -0.2
     cmd(1.560, -3.0)
     got = []
@@ -408,6 +408,89 @@ def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_r
         got += sent()
         time.sleep(0.01)
     assert np.allclose([g[0] for g in got], [0.1, 0.12, 0.14, 0.16, 0.18, 0.9, 0.88], atol=1e-9), got
+
+
+def _jaw_psm(rig):
+    psm = next(d for d in rig.system.slaves if d.settings.namespace == "PSM1")
+    psm.settings = psm.settings.model_copy(update={"jaw": True, "jaw_range_rad": (-0.2, 1.2), "jaw_rate_rad_s": 2.0})
+    psm.shutdown()
+    assert psm.configure().ok
+    rig.listen("PSM1/jaw/servo_jp")
+    time.sleep(0.2)
+    return psm
+
+
+def _jaw_sent(rig, n=None, timeout=2.0):
+    got, t_end = [], time.monotonic() + (timeout if n is not None else 0.2)
+    while (n is None or len(got) < n) and time.monotonic() < t_end:
+        got += [TS.deserialize_cdr(p, "sensor_msgs/msg/JointState").position.tolist()[0]
+                for p in rig.received("PSM1/jaw/servo_jp")]
+        time.sleep(0.01)
+    return got
+
+
+def test_an_impossible_jaw_reading_is_rejected_and_never_a_setpoint(rig):
+    """Review F3: a well-formed, finite, fresh jaw/measured_js of 40 rad (the jaw cannot be there)
+    was where the follower started: 40 rad went out on jaw/servo_jp. A reading more than 0.3 rad
+    outside jaw_range_rad is now rejected (counted), and a start just outside is clamped in."""
+    psm = _jaw_psm(rig)
+    n0 = psm.rej.total
+    rig.put("PSM1/jaw/measured_js", _ros_joint_state([40.0]))
+    _wait(lambda: psm.read(1.0) and psm.rej.total > n0, "the rejection")
+    assert np.isnan(psm.jaw)
+    assert psm.write(1.0, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 0.3))
+    assert _jaw_sent(rig) == []
+    rig.put("PSM1/jaw/measured_js", _ros_joint_state([1.35]))        # 0.15 rad beyond hi: plausible
+    _wait(lambda: psm.read(1.0) and psm.jaw == 1.35, "the reading")
+    psm.write(1.0, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, float("nan")))
+    psm.write(1.01, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 1.2))
+    assert _jaw_sent(rig, 1) == [1.2]
+
+
+def test_a_following_start_needs_a_fresh_jaw_reading(rig):
+    """Review F4: the jaw stream stops (its last reading 0.0); following moves the jaw setpoint
+    to 1.2; a clutch; following resumes 60 s later: it restarted from the 60 s old 0.0 (a 1.2 rad
+    jump). Now no jaw setpoint is sent until a fresh reading arrives (one notice says why), and
+    the start is then that reading."""
+    psm = _jaw_psm(rig)
+    rig.put("PSM1/jaw/measured_js", _ros_joint_state([0.0]))
+    _wait(lambda: psm.read(1.0) and psm.jaw == 0.0, "the jaw reading")
+    t = 1.0
+    for _ in range(80):                      # 0.8 s at 2 rad/s: the jaw setpoint reaches 1.2
+        psm.write(t, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 1.2))
+        t += 0.01
+    psm.write(t, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, float("nan")))   # clutch
+    got = _jaw_sent(rig, 80)
+    assert len(got) == 80 and got[-1] == pytest.approx(1.2)
+    t += 60.0
+    psm.take_notices()
+    for _ in range(3):
+        psm.write(t, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 1.2))
+        t += 0.01
+    assert _jaw_sent(rig) == []
+    notes = psm.take_notices()
+    assert len(notes) == 1 and "no jaw reading in the last 0.1 s" in notes[0], notes
+    rig.put("PSM1/jaw/measured_js", _ros_joint_state([1.1]))
+    _wait(lambda: psm.read(t) and psm.jaw == 1.1, "a fresh reading")
+    psm.write(t, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 1.2))
+    assert _jaw_sent(rig, 1) == [1.1]
+
+
+def test_a_future_stamped_jaw_reading_goes_stale_instead_of_holding_the_jaw(rig):
+    """Review F5: a jaw/measured_js stamped an hour ahead (a clock step on the dVRK PC) makes every
+    correct reading after it 'out of order', so the reading stays at that sample's value. It then
+    goes stale like a stopped stream: no following start from it, no jaw setpoint, and a notice.
+    (measured_js frozen the same way is a FAULT by the slave's stale watchdog.)"""
+    psm = _jaw_psm(rig)
+    rig.put("PSM1/jaw/measured_js", _ros_joint_state([0.1], t=time.time() + 3600.0))
+    _wait(lambda: psm.read(1.0) and psm.jaw == 0.1, "the future-stamped reading")
+    n0 = psm.rej.total
+    rig.put("PSM1/jaw/measured_js", _ros_joint_state([0.9]))
+    _wait(lambda: psm.read(1.0) and psm.rej.total > n0, "the next reading, rejected")
+    psm.take_notices()
+    assert psm.write(1.5, SlaveCommand(np.zeros(6), np.zeros(6), 1, 0.0, 0.5))     # 0.5 s later
+    assert _jaw_sent(rig) == []
+    assert any("no jaw reading in the last 0.1 s" in n for n in psm.take_notices())
 
 
 def test_fuzz_the_jaw_reading_never_raises_and_only_a_valid_sample_is_the_jaw(rig):

@@ -32,8 +32,9 @@ def test_the_target_is_clamped_to_the_range():
     assert f.step(5.0, 1.0, 0.01) == 1.2             # 1000 rad/s would reach 11: clamped at hi
     assert f.step(-5.0, 1.0, 0.02) == -0.2           # and lo
     g = JawFollower(-0.2, 1.2, 1.0)
-    assert g.step(0.0, 1.5, 0.0) == 1.5              # measured beyond the range: no jump into it
-    assert g.step(0.0, 1.5, 0.01) == pytest.approx(1.49)
+    assert g.step(0.0, 1.3, 0.0) == 1.2              # measured beyond the range: the start is inside it
+    assert g.step(0.0, 1.3, 0.01) == pytest.approx(1.19)
+    assert JawFollower(-0.2, 1.2, 1.0).step(0.0, -0.5, 0.0) == -0.2
 
 
 def test_a_pause_is_not_a_large_step_and_time_never_runs_backwards():

@@ -164,3 +164,34 @@ def test_the_runner_feeds_the_lock_with_each_new_samples_age_and_the_deadlines_m
     assert lock.adjustments >= 2 and lock.age_s == pytest.approx(0.9e-3, abs=0.05e-3), lock.summary()
     assert lock.shifted_s < -0.4e-3                           # earlier and earlier
     assert stats.cycles >= 1000 and runner.telemetry()["loop"]["phase_lock"]["adjustments"] == lock.adjustments
+
+def _run_against(master_hz, T=0.001, latency=0.00015, cycles=100_000):
+    lock = PhaseLock(T, 0.0004)
+    t0, seen = 0.0003, -1
+    Tm = 1.0 / master_hz
+    for k in range(cycles):
+        r = t0 + k * T
+        n = math.floor((r - latency) / Tm)       # the newest sample delivered by this read
+        if n > seen:
+            seen = n
+            lock.observe(r - n * Tm)
+        t0 += lock.shift()
+    return lock
+
+
+def test_a_master_whose_rate_is_not_the_loops_does_not_keep_the_loop_moving():
+    """Review F6: a 700 Hz master (a haptic device at its own rate) and a 1 kHz loop: the ages of
+    new samples are spread over the whole period whatever the loop's phase, so there is no phase
+    to lock to (the circular mean's resultant is near 0). The lock used to decide a correction in
+    most windows and slew the loop by up to half a period each time, for ever; it now leaves such
+    a stream alone and counts the windows."""
+    lock = _run_against(700.0)
+    windows = 100_000 * 0.7 / lock.window
+    assert lock.unlocked_windows > 0.9 * windows and lock.summary()["unlocked_windows"] == lock.unlocked_windows
+    assert lock.adjustments < 0.1 * windows, \
+        f"{lock.adjustments} corrections in {windows:.0f} windows, the loop moved {lock.shifted_s * 1e3:.1f} ms in 100 s"
+
+
+def test_a_master_at_the_loops_rate_locks_once():
+    lock = _run_against(1000.0)
+    assert lock.adjustments <= 1 and abs(lock.age_s - 0.0004) < 0.05e-3

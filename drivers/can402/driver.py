@@ -172,6 +172,11 @@ class _Link:
         if self._batched and self.lost is None:
             self.bus.hold()
 
+    def discard(self) -> None:
+        """Drop whatever a loopback bus holds and end its hold (after a failed cycle)."""
+        if self._batched and self.bus is not None:
+            self.bus.discard()
+
     def flush(self) -> None:
         if not self._batched:
             return
@@ -288,6 +293,8 @@ class Can402Slave(SlaveDevice):
                 raise ValueError(f"{name}: axis {j + 1}: no bus {a.bus!r} in [can]")
             link = self.links.setdefault(a.bus, _Link(buses[a.bus]))
             self.axes.append(_Axis(j, a, link, types[j], settings))
+        # the axes of each bus, in joint order: a cycle's frames are sent bus by bus
+        self._link_axes = [(link, [ax for ax in self.axes if ax.link is link]) for link in self.links.values()]
         self._handlers: dict[tuple[str, int], tuple] = {}
         for ax in self.axes:
             n, b = ax.node, ax.link.name
@@ -599,25 +606,30 @@ class Can402Slave(SlaveDevice):
 
     # ------------------------------------------------------------------ frames out
     def _send_cycle(self, now: float) -> None:
-        """Every axis its RPDO, then one SYNC per bus."""
-        what = ""
-        try:
-            for link in self.links.values():
+        """Per bus: its axes' RPDOs, then its SYNC (one write on a loopback bus). A bus whose
+        send fails trips the robot at once (every axis quick-stop) and the other buses still get
+        theirs this cycle: a lost bus never keeps the drives on the arm's other bus from the
+        quick-stop (review F1). RuntimeError (the fault) after every bus had its turn."""
+        failed = None
+        for link, axes in self._link_axes:
+            what = f"bus {link.name}"
+            try:
                 link.hold()
-            for ax in self.axes:
-                what = f"RPDO1 to {ax.label}"
-                ax.link.send(P.RPDO1_BASE + ax.node, P.encode_rpdo(ax.controlword, ax.target))
-                self.rpdos_sent += 1
-            for link in self.links.values():
+                for ax in axes:
+                    what = f"RPDO1 to {ax.label}"
+                    link.send(P.RPDO1_BASE + ax.node, P.encode_rpdo(ax.controlword, ax.target))
+                    self.rpdos_sent += 1
                 what = f"SYNC on bus {link.name}"
                 link.send(P.SYNC_ID, b"")
                 self.syncs_sent += 1
-            for link in self.links.values():
                 what = f"RPDOs and SYNC on bus {link.name}"
                 link.flush()
-        except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue)
-            self._trip(f"{what}: send failed: {exc}")
-            raise RuntimeError(self._fault) from None
+            except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue), a lost link
+                link.discard()         # nothing of this bus stays held for a later write
+                self._trip(f"{what}: send failed: {exc}")
+                failed = failed or self._fault
+        if failed is not None:
+            raise RuntimeError(self._fault)
         self._syncs += 1
         self._sync_t = now
 

@@ -169,6 +169,11 @@ class LoopbackBus(can.BusABC):
         """Keep the next sends until ``flush()`` (one write for a cycle's frames)."""
         self._held = True
 
+    def discard(self) -> None:
+        """Drop every held frame; the hold ends."""
+        self._held = False
+        self._tx.clear()
+
     def flush(self) -> None:
         """Send every held frame in one write; the hold ends."""
         self._held = False
@@ -177,11 +182,17 @@ class LoopbackBus(can.BusABC):
         self._check()
         data = bytes(self._tx)
         self._tx.clear()
+        # one send: it waits at most io_timeout in all (sendall would wait again after each part
+        # that went out); what did not go out is a peer that stopped reading: the bus is lost
         try:
-            self.socket.sendall(data)
+            sent = self.socket.send(data)
         except (OSError, ValueError) as exc:
             self._broken = f"loopback send failed: {type(exc).__name__}: {exc or 'timed out'}"
             raise can.CanOperationError(self._broken) from None
+        if sent != len(data):
+            self._broken = (f"loopback send failed: {sent} of {len(data)} bytes went out within the I/O timeout "
+                            "(the peer stopped reading)")
+            raise can.CanOperationError(self._broken)
 
     # -- in
     def _fill(self, timeout: float | None) -> None:

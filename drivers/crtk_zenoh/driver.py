@@ -279,6 +279,10 @@ class _CrtkDevice:
         self.shared = None
 
 
+JAW_MARGIN_RAD = 0.3     # a jaw reading beyond jaw_range_rad by more is implausible (rejected)
+JAW_STALE_S = 0.1        # a following start needs a jaw reading at most this old
+
+
 @register("slave", "crtk_zenoh")
 class CrtkSlave(_CrtkDevice, SlaveDevice):
     """A CRTK arm (dVRK PSM) over zenoh; see the module docstring."""
@@ -296,6 +300,8 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         self.setpoint = np.full(self.n_joints, np.nan)
         self.commands_sent = 0
         self.jaw = math.nan             # rad, the last accepted jaw/measured_js (NaN: none yet)
+        self._jaw_t = -math.inf         # bridge time it was taken
+        self._jaw_withheld = False      # a jaw setpoint withheld for want of a fresh reading (reported once)
 
     def on_configure(self) -> None:
         """Open (or share) the zenoh session and declare subscribers, publishers and the
@@ -364,9 +370,13 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         jaw = float(msg.position[0])
         if not math.isfinite(jaw):
             return self.rej.reject(key, "non-finite")
+        lo, hi = self.settings.jaw_range_rad
+        if not lo - JAW_MARGIN_RAD <= jaw <= hi + JAW_MARGIN_RAD:
+            return self.rej.reject(key, f"jaw angle {jaw:.4g} rad outside jaw_range_rad by more than "
+                                        f"{JAW_MARGIN_RAD:g} rad")
         if not self._fresh_stamp(self._jaw_js, msg.header, now):
             return
-        self.jaw = jaw
+        self.jaw, self._jaw_t = jaw, now
 
     def on_write(self, now: float, command: SlaveCommand) -> None:
         pos = np.asarray(command.position, float)
@@ -379,9 +389,17 @@ class CrtkSlave(_CrtkDevice, SlaveDevice):
         self._servo.put(cdr.JointState(header, [], pos, vel).encode())
         self.commands_sent += 1
         if self._jaw is not None:
-            jaw = self._jaw_follow.step(command.jaw, self.jaw, now)
+            # a following start begins from a fresh reading only (an old one may be far from the jaw)
+            fresh = now - self._jaw_t <= JAW_STALE_S
+            jaw = self._jaw_follow.step(command.jaw, self.jaw if fresh else math.nan, now)
             if jaw is not None:
                 self._jaw.put(cdr.JointState(header, [], np.array([jaw]), np.zeros(0)).encode())
+                self._jaw_withheld = False
+            elif math.isfinite(command.jaw) and not self._jaw_withheld:
+                self._jaw_withheld = True
+                age = "none yet" if math.isnan(self.jaw) else f"the last {now - self._jaw_t:.3g} s ago"
+                self.rej.notices.append(f"{self.keys.jaw_measured_js}: no jaw reading in the last {JAW_STALE_S:g} s "
+                                        f"({age}): no jaw setpoint until one arrives")
 
     def on_request_state(self, command: str) -> None:
         if command == "enable":
