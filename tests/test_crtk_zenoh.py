@@ -361,17 +361,22 @@ def test_with_synchronised_clocks_a_sample_is_as_old_as_its_ros_stamp():
         r.close()
 
 
-def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_rate_limited(rig):
-    """jaw = true: jaw/servo_jp is the command's jaw (the paired master's gripper while following,
-    NaN otherwise) clamped to jaw_range_rad and moved at most jaw_rate_rad_s from the measured jaw
-    (jaw/measured_js): nothing before a jaw reading (it would be a jump), nothing while NaN, and
-    after a NaN it starts again from the measured jaw."""
+def _jaw_psm(rig):
     psm = next(d for d in rig.system.slaves if d.settings.namespace == "PSM1")
     psm.settings = psm.settings.model_copy(update={"jaw": True, "jaw_range_rad": (-0.2, 1.2), "jaw_rate_rad_s": 2.0})
     psm.shutdown()
     assert psm.configure().ok
     rig.listen("PSM1/jaw/servo_jp")
     time.sleep(0.2)
+    return psm
+
+
+def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_rate_limited(rig):
+    """jaw = true: jaw/servo_jp is the command's jaw (the paired master's gripper while following,
+    NaN otherwise) clamped to jaw_range_rad and moved at most jaw_rate_rad_s from the measured jaw
+    (jaw/measured_js): nothing before a jaw reading (it would be a jump), nothing while NaN, and
+    after a NaN it starts again from the measured jaw."""
+    psm = _jaw_psm(rig)
 
     def sent():
         return [TS.deserialize_cdr(p, "sensor_msgs/msg/JointState").position.tolist() for p in
@@ -408,16 +413,6 @@ def test_the_jaw_follows_the_masters_gripper_from_the_measured_jaw_clamped_and_r
         got += sent()
         time.sleep(0.01)
     assert np.allclose([g[0] for g in got], [0.1, 0.12, 0.14, 0.16, 0.18, 0.9, 0.88], atol=1e-9), got
-
-
-def _jaw_psm(rig):
-    psm = next(d for d in rig.system.slaves if d.settings.namespace == "PSM1")
-    psm.settings = psm.settings.model_copy(update={"jaw": True, "jaw_range_rad": (-0.2, 1.2), "jaw_rate_rad_s": 2.0})
-    psm.shutdown()
-    assert psm.configure().ok
-    rig.listen("PSM1/jaw/servo_jp")
-    time.sleep(0.2)
-    return psm
 
 
 def _jaw_sent(rig, n=None, timeout=2.0):
