@@ -145,6 +145,9 @@ def _constraint_cases(kins):
         "tip_vs_own_shaft": lambda name, **kw: C.PointLine(name, C.RobotPoint(0), C.RobotShaft(0), **kw),
         "tip_vs_moving_line": lambda name, **kw: C.PointLine(name, C.RobotPoint(0), ml, **kw),
         "moving_point_vs_moving_line": lambda name, **kw: C.PointLine(name, mp, ml, **kw),
+        # (ml moves along y only: each of the three terms of zeta's -(dD/dp . v) needs its own axis)
+        "tip_vs_line_moving_along_every_axis": lambda name, **kw: C.PointLine(
+            name, C.RobotPoint(0), C.WorldLine(ml.point, ml.direction, velocity=[0.015, 0.01, -0.02], omega=ml.omega), **kw),
     }
 
 
@@ -533,12 +536,17 @@ def _lineline_cases(kins):
     across = np.cross(k0.shaft_u, k1.shaft_u)
     moving = dict(velocity=[0.0, 0.01, -0.02], omega=[0.1, -0.2, 0.05])
     crossing = lambda: C.WorldLine(mid + 0.01 * across / np.linalg.norm(across), k1.shaft_u, lo=-0.05, hi=0.05, **moving)
+    # (``moving`` has no x velocity: each term of zeta's dD/dp . v needs its own axis)
+    oblique = lambda: C.WorldLine(mid + 0.01 * across / np.linalg.norm(across), k1.shaft_u, lo=-0.05, hi=0.05,
+                                  velocity=[0.015, 0.01, -0.02], omega=moving["omega"])
     parallel = lambda: C.WorldLine(mid + [0.0, 0.012, 0.0], k0.shaft_u, lo=-0.05, hi=0.05, **moving)
     return {
         "shaft_vs_shaft": lambda **kw: C.LineLine("ll", C.RobotShaft(0), C.RobotShaft(1), **kw),
         "moving_segment_vs_shaft": lambda **kw: C.LineLine("ll", crossing(), C.RobotShaft(0), **kw),
         "shaft_vs_moving_segment": lambda **kw: C.LineLine("ll", C.RobotShaft(0), crossing(), **kw),
         "shaft_vs_parallel_segment": lambda **kw: C.LineLine("ll", C.RobotShaft(0), parallel(), **kw),
+        "segment_moving_along_every_axis_vs_shaft": lambda **kw: C.LineLine("ll", oblique(), C.RobotShaft(0), **kw),
+        "shaft_vs_segment_moving_along_every_axis": lambda **kw: C.LineLine("ll", C.RobotShaft(0), oblique(), **kw),
         "moving_segment_vs_moving_segment": lambda **kw: C.LineLine(
             "ll", crossing(), C.WorldLine(mid - [0.0, 0.0, 0.02], [1.0, 0.3, 0.0], lo=-0.05, hi=0.05,
                                           velocity=[0.02, 0.0, 0.01], omega=[0.0, 0.3, 0.1]), **kw),
@@ -839,8 +847,9 @@ def test_drift_compensation_of_squared_distance_rows_is_the_shortfall_over_scale
 
 
 def test_reported_solve_time_is_osqp_time_in_microseconds():
-    """solve_time_us is OSQP's own solve time in microseconds: more than 1 us (no solve of this
-    problem is faster) and no more than the whole step, which is no more than the wall time
+    """solve_time_us is OSQP's own solve time in microseconds: the time OSQP reports for the
+    step's solve (its info, read after the step) times 1e6 exactly, more than 1 us (no solve of
+    this problem is faster) and no more than the whole step, which is no more than the wall time
     measured around the call."""
     import time
 
@@ -853,4 +862,5 @@ def test_reported_solve_time_is_osqp_time_in_microseconds():
         wall_us = (time.perf_counter() - t0) * 1e6
         assert res.ok and res.solver == "osqp"
         assert 1.0 < res.solve_time_us <= res.step_time_us <= wall_us
+        assert res.solve_time_us == qp._ext.info.solve_time * 1e6
 

@@ -236,6 +236,42 @@ def test_non_finite_constraint_data_gives_status_and_zero_command(where, value):
     assert qp.step(sc.q0, t, r).ok
 
 
+def test_a_step_refused_for_non_finite_constraint_data_still_reports_the_tracking_errors():
+    """The tracking errors do not depend on the constraints: a step refused as non_finite_data
+    (a NaN plane offset) reports each robot's real translation and rotation error, as a
+    feasible step would (targets 3 and 4 mm away and 0.2 rad about z for the first robot),
+    not NaN placeholders."""
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t, r = sc.home_targets()
+    td = [t[0] + [0.003, 0.0, 0.0], t[1] + [0.0, 0.004, 0.0]]
+    rd = [Q.mul(Q.from_axis_angle([0, 0, 1.0], 0.2), r[0]), r[1]]
+    plane = next(c for c in qp.constraints if isinstance(c, C.PointPlane))
+    plane.c = plane.c.copy()
+    plane.c[0] = np.nan
+    res = qp.step(sc.q0, td, rd)
+    assert not res.ok and res.status == "non_finite_data"
+    assert np.allclose(res.translation_error, [0.003, 0.004], rtol=0.0, atol=1e-12)
+    assert np.allclose(res.rotation_error, [0.2, 0.0], rtol=0.0, atol=1e-7)
+
+
+@pytest.mark.parametrize("status", ["OSQP_NON_CVX", "OSQP_SIGINT", "OSQP_UNSOLVED"])
+def test_an_osqp_failure_without_a_status_name_is_a_solver_error(monkeypatch, status):
+    """OSQP ending with a status that has no name of its own here (non-convex, interrupted,
+    unsolved), with no fallback: ok False, status "solver_error" (a string, as every status),
+    zero command."""
+    import osqp
+
+    sc = infant_scene()
+    qp = TeleopQP(sc.kins, sc.constraints, replace(sc.config, fallback=False))
+    code = int(getattr(osqp.SolverStatus, status))
+    monkeypatch.setattr(qp, "_solve", lambda: (np.full(qp.n, 0.01), code, 10, 1.0))
+    t, r = sc.home_targets()
+    res = qp.step(sc.q0, t, r)
+    assert (res.ok, res.status, res.solver) == (False, "solver_error", "osqp")
+    assert np.all(res.qdot == 0.0)
+
+
 def test_iteration_limit_gives_status_and_zero_command():
     sc = infant_scene()
     sc.config = replace(sc.config, max_iter=1, fallback=False)

@@ -1,8 +1,10 @@
 """The solver behind the control step (issue 14): ``controller.solver = "daqp"`` (DAQP's
 warm-started model every step) against an exact reference, its failure statuses, the data it is
 given, and OSQP's public-API path against the extension path it stands in for."""
+import types
 from dataclasses import replace
 
+import daqp
 import numpy as np
 import pytest
 
@@ -167,3 +169,98 @@ def test_osqp_hands_out_a_fresh_solution_array_per_access():
     assert a is not b and not np.shares_memory(a, b) and a.flags.owndata
     qp.step(sc.q0, [t + 0.01 for t in t0], r0)
     assert np.array_equal(first.qdot, kept)
+
+
+def _daqp_qp(monkeypatch, constraints=None):
+    """The infant scene under solver = "daqp" (its own constraints, or ``constraints``) on a clock
+    that advances exactly 0.5 s per read (test_mutants._Clock)."""
+    from test_mutants import _Clock
+
+    sc = infant_scene()
+    cfg = replace(sc.config, solver="daqp")
+    qp = TeleopQP(sc.kins, sc.constraints if constraints is None else constraints, cfg)
+    monkeypatch.setattr(qp_module, "time", types.SimpleNamespace(perf_counter=_Clock().perf_counter))
+    return qp, sc
+
+
+def _fresh_daqp(qp):
+    """The last step's tightened problem solved by a DAQP model set up here: (x, iterations)."""
+    P, f, W, _, _, _ = qp.dense_problem()
+    m, n = qp.m, qp.n
+    bu = np.concatenate([qp.u[m:], qp.u[:m]])
+    bl = np.concatenate([qp.l[m:], np.full(m, -1e30)])
+    model = daqp.Model()
+    assert model.setup(P, f, W, bu, bl)[0] == 1
+    x, _, flag, info = model.solve()
+    assert flag == 1
+    return np.asarray(x), info["iterations"]
+
+
+def test_daqp_solver_reports_daqps_iterations_and_the_solve_time(monkeypatch):
+    """solver = "daqp": a step's iterations are DAQP's own (those of a model set up here on the same
+    problem, several with the targets 30 mm into the board) and its solve time is the time around
+    DAQP's calls, in microseconds (one 0.5 s tick of the fake clock: 5e5)."""
+    qp, sc = _daqp_qp(monkeypatch)
+    t, r = sc.home_targets()
+    res = qp.step(sc.q0, [x + [0.0, 0.0, -0.03] for x in t], r)
+    assert res.ok and res.solver == "daqp" and qp.active(res.qdot).any()
+    x_ref, iters = _fresh_daqp(qp)
+    assert iters > 1 and res.iterations == iters
+    assert np.allclose(res.qdot, x_ref, rtol=0.0, atol=1e-12)
+    assert res.solve_time_us == 5e5
+
+
+def test_a_daqp_setup_that_fails_holds_with_its_status(monkeypatch):
+    """A plane 1e31 m away that the tip must stay beyond (finite data, so it reaches the solver):
+    DAQP's setup already finds the row bound below the row's lower bound and returns infeasible.
+    The step holds with status infeasible, solver daqp, 0 iterations and the time DAQP took; no
+    model is kept, so the next step (the plane moved out of the way) is set up and solved."""
+    hopeless = C.PointPlane("hopeless", C.RobotPoint(0), [[0.0, 0.0, 1.0]], [1e31])
+    qp, sc = _daqp_qp(monkeypatch, [hopeless])
+    t, r = sc.home_targets()
+    res = qp.step(sc.q0, t, r)
+    assert (res.ok, res.status, res.solver, res.iterations) == (False, "infeasible", "daqp", 0)
+    assert res.solve_time_us == 5e5 and not res.qdot.any()
+    hopeless.c = np.array([-1.0])
+    res = qp.step(sc.q0, t, r)
+    assert res.ok and res.status == "solved" and res.solver == "daqp"
+    assert np.allclose(res.qdot, _fresh_daqp(qp)[0], rtol=0.0, atol=1e-12)
+
+
+def test_a_daqp_error_fails_one_step_and_the_next_step_starts_a_new_model(monkeypatch):
+    """DAQP raising (here its model's update) is one failed step: solver_error, 0 iterations, the
+    time until the error, zero command; the broken model is dropped, so the next step sets up a
+    new one and is solved (the optimum of a model set up here)."""
+    qp, sc = _daqp_qp(monkeypatch)
+    t, r = sc.home_targets()
+    assert qp.step(sc.q0, t, r).ok
+
+    def broken(**kw):
+        raise RuntimeError("daqp")
+
+    qp._daqp_model = types.SimpleNamespace(update=broken)
+    res = qp.step(sc.q0, t, r)
+    assert (res.ok, res.status, res.solver, res.iterations) == (False, "solver_error", "daqp", 0)
+    assert res.solve_time_us == 5e5 and not res.qdot.any()
+    td = [x + [0.0, 0.0, -0.03] for x in t]
+    res = qp.step(sc.q0, td, r)
+    assert res.ok and res.status == "solved" and res.solver == "daqp"
+    assert np.allclose(res.qdot, _fresh_daqp(qp)[0], rtol=0.0, atol=1e-12)
+
+
+def test_the_public_osqp_api_path_reports_osqps_solve_time_and_warns_nothing():
+    """On the public-API path a step's solve time is the time OSQP reports for that solve (its
+    info, read after the step) in microseconds, exactly; and the step emits no warning (OSQP's
+    ``solve`` warns on every call unless ``raise_error`` is given: a warning per control cycle)."""
+    import warnings
+
+    sc = infant_scene()
+    qp = sc.make_qp()
+    qp._ext = None
+    t, r = sc.home_targets()
+    for k in range(3):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            res = qp.step(sc.q0, [x + [0.0, 0.0, 0.002 * k] for x in t], r)
+        assert res.ok and res.solver == "osqp" and res.iterations > 0
+        assert res.solve_time_us == qp.solver._solver.info.solve_time * 1e6 > 1.0

@@ -298,3 +298,29 @@ def test_parallel_at_d_safe_holds_on_the_first_step():
     assert abs(d0 - D_SAFE) < 1e-12
     assert statuses == {"solved"}
     assert dmin >= D_SAFE - 1e-6
+
+
+def test_a_shaft_shaft_constraint_is_reported_once_under_its_own_name():
+    """The five branch rows of a shaft-shaft constraint are one fixture: the check before enabling
+    (``fixture_violations``) and the run summary (``constraint_summary``) name it once, by the
+    constraint's name (not its branch rows ``/a_lo`` ...), with the exact segment distance.
+    Two parallel vertical PSM shafts whose remote centres are 6 mm apart, d_safe 9 mm."""
+    from bridge.recorder import constraint_summary
+    from bridge.watchdogs import fixture_violations
+
+    kins = [RobotKinematics("left", "psm", aim_base([0.0, 0.0, 0.1], [0.0, 0.0, 0.0])),
+            RobotKinematics("right", "psm", aim_base([0.006, 0.0, 0.16], [0.006, 0.0, 0.0]))]
+    qs = [np.array([0.0, 0.0, 0.12, 0.0, 0.0, 0.0])] * 2
+    cons = [C.shaft_shaft("shafts", 0, 1, d_safe=D_SAFE)]
+    qp = TeleopQP(kins, cons, QPConfig(lambdas=[[0.01] * 6] * 2))
+    for k, q in zip(kins, qs):
+        k.update(q)
+    exact = float(exact_distance_np(*kins[0].shaft_segment(), *kins[1].shaft_segment()))
+    assert exact == pytest.approx(0.006, abs=1e-9)
+    found = fixture_violations(cons, kins, qs)
+    assert [(name, d_safe, zone) for name, _, d_safe, zone in found] == [("shafts", D_SAFE, C.RESTRICTED)]
+    assert found[0][1] == pytest.approx(exact, abs=1e-12)
+    qp.step(qs, [k.t.copy() for k in kins], [k.r.copy() for k in kins])
+    summary = constraint_summary(qp, qp.dist[None, :].copy())
+    assert list(summary) == ["shafts"]
+    assert summary["shafts"]["min_distance_mm"] == pytest.approx(exact * 1e3, abs=1e-4)
