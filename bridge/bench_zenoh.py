@@ -60,8 +60,15 @@ def _workcell_text(port: int, period_s: float, align: bool = False) -> str:
     return text
 
 
+def _fake_at_fifo() -> None:
+    """sim-dvrk's process (before exec): SCHED_FIFO 70 on CPU 0, the bridge's loop at FIFO being
+    pinned to the last CPU: each has a CPU, as a dVRK has its own PC."""
+    os.sched_setaffinity(0, {0})
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(70))
+
+
 class _Fake:
-    def __init__(self, cfg: pathlib.Path, port: int, workdir: pathlib.Path, seconds: float):
+    def __init__(self, cfg: pathlib.Path, port: int, workdir: pathlib.Path, seconds: float, fifo: bool = False):
         self.stats_path = workdir / "fake-stats.json"
         self.err_path = workdir / "fake-stderr.txt"
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]))
@@ -70,7 +77,8 @@ class _Fake:
                 [sys.executable, "-m", "bridge.cli", "sim-dvrk", "--config", str(cfg), "--listen",
                  f"tcp/127.0.0.1:{port}", "--stats", str(self.stats_path), "--duration", str(seconds + 120),
                  "--script-start", "enable"],
-                stdout=subprocess.DEVNULL, stderr=err, cwd=workdir, env=env)
+                stdout=subprocess.DEVNULL, stderr=err, cwd=workdir, env=env,
+                preexec_fn=_fake_at_fifo if fifo else None)
         t_end = time.monotonic() + START_TIMEOUT_S
         while "sim-dvrk: serving " not in self.err_path.read_text():
             if self.proc.poll() is not None or time.monotonic() > t_end:
@@ -172,12 +180,17 @@ def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False
     """The end-to-end latency master sample -> PSM servo_jp through the bridge (see the module
     docstring), over ``seconds`` of the dvrk-zenoh workcell against the fake dVRK, the CDR
     codec's microseconds per message type, and what a cycle's puts cost the loop, express against
-    batched (``publish``). ``realtime``: the bridge's loop with SCHED_FIFO (off by
-    default: pinned at FIFO priority it starves the fake on a 2-core machine)."""
+    batched (``publish``). ``realtime``: the bridge's loop with SCHED_FIFO, pinned to the last
+    CPU, and (where there are two CPUs or more) the fake's process at SCHED_FIFO 70 on CPU 0, so
+    that neither starves the other (on a 2-core machine a FIFO bridge starved a SCHED_OTHER
+    fake: its setpoints then reached the fake 9 ms late)."""
     from drivers.crtk_zenoh.bench import codec_benchmark, publish_benchmark
+
+    from .realtime import fifo_permitted
 
     codec = codec_benchmark(1.0)
     publish = publish_benchmark()
+    fake_fifo = bool(realtime and fifo_permitted() and (os.cpu_count() or 1) >= 2)
     runs = {}
     with tempfile.TemporaryDirectory(prefix="bench-zenoh-") as tmp:
         for align in (False, True):
@@ -186,7 +199,7 @@ def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False
             port = _free_port()
             cfg = work / "dvrk-zenoh-bench.toml"
             cfg.write_text(_workcell_text(port, period_s, align))
-            fake = _Fake(cfg, port, work, seconds)
+            fake = _Fake(cfg, port, work, seconds, fifo=fake_fifo)
             try:
                 bridge, runner, stats = _run_bridge(cfg, seconds, realtime)
             finally:
@@ -195,8 +208,8 @@ def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False
                            "fake_loop": fake_stats.get("loop")}
             if runner.phase_lock is not None:
                 runs[align]["phase_lock"] = runner.phase_lock.summary()
-    return {"seconds": seconds, "period_s": period_s, **runs[False], "codec_us": codec, "publish": publish,
-            "aligned": runs[True],
+    return {"seconds": seconds, "period_s": period_s, "fake_fifo": fake_fifo, **runs[False], "codec_us": codec,
+            "publish": publish, "aligned": runs[True],
             "note": "top level: the shipped dvrk-zenoh file (the loop's phase free); aligned: the same with "
                     "[loop] align_to = \"MTML\" and [zenoh] clocks_synchronized = true, run next in the same session"}
 

@@ -38,7 +38,7 @@ class LoopConfig:
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
     simulated: bool = True
     align_to: str | None = None         # a master's name: the phase follows its stream (bridge.phase)
-    align_age_s: float = 0.0004
+    align_age_s: float = 0.0007
 
 
 class Runner:

@@ -83,8 +83,10 @@ class LoopSection(Strict):
         "align_age_s after a sample's stamp (bridge/phase.py); needs a crtk_zenoh master and [zenoh] "
         "clocks_synchronized = true"))] | None = None
     align_age_s: Annotated[float, Field(gt=0.0, le=0.05, description=(
-        "s: the age of the master's newest sample at the read that align_to aims at (the transport "
-        "plus a margin for its jitter); less than the period"))] = 0.0004
+        "s: the age of the master's newest sample (from its stamp) at the read that align_to aims "
+        "at: the master's own stamp-to-publish time, the transport and a margin for their jitter "
+        "(against sim-dvrk: 0.4 ms read before a quarter of the samples had arrived, 0.7 ms before "
+        "1 %); less than the period"))] = 0.0007
 
 
 class ControllerSection(Strict):

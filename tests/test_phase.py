@@ -113,7 +113,7 @@ def _zenoh_data():
 
 def test_align_to_is_accepted_for_a_crtk_master_with_synchronised_clocks():
     wc = W.parse(_zenoh_data(), "x.toml", base_dir=CONFIGS)
-    assert wc.loop.align_to == "MTML" and wc.loop.align_age_s == 0.0004
+    assert wc.loop.align_to == "MTML" and wc.loop.align_age_s == 0.0007
 
 
 @pytest.mark.parametrize("change, message", [
