@@ -192,6 +192,19 @@ def _mock_loop(period_s: float, rt):
     return bridge, runner
 
 
+def _run_mock_loop(period_s: float, rt, seconds: float, attach=None):
+    """One ``_mock_loop`` run of ``seconds``; ``attach(bridge, runner)`` (an output with ``close()``:
+    the monitoring publisher, a recorder) is made before the run and closed after it. Returns
+    (bridge, runner, the run's CycleStats, the output or None)."""
+    bridge, runner = _mock_loop(period_s, rt)
+    out = attach(bridge, runner) if attach is not None else None
+    try:
+        return bridge, runner, runner.run(seconds), out
+    finally:
+        if out is not None:
+            out.close()
+
+
 def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False, rounds: int = 1,
          switch_interval: float | None = None, modes: tuple[str, ...] | None = None,
          align: bool = True) -> dict:
@@ -229,13 +242,8 @@ def loop(seconds: float = 10.0, period_s: float = 0.001, telemetry: bool = False
                     order = order[::-1]
                 for tel in order:
                     key = label + ("+telemetry" if tel else "")
-                    bridge, runner = _mock_loop(period_s, rt)
-                    pub = sink.publisher(bridge, runner, align) if tel else None
-                    try:
-                        stats = runner.run(seconds)
-                    finally:
-                        if pub is not None:
-                            pub.close()
+                    bridge, runner, stats, pub = _run_mock_loop(period_s, rt, seconds,
+                                              (lambda b, r: sink.publisher(b, r, align)) if tel else None)
                     s = stats.summary()
                     pooled.setdefault(key, []).append(stats.samples()["lateness_ns"])
                     cycles = s["cycles"]
@@ -354,17 +362,11 @@ def record(seconds: float = 5.0, rounds: int = 3, period_s: float = 0.001) -> di
     with tempfile.TemporaryDirectory(prefix="bench-record-") as tmp:
         for i in range(int(rounds)):
             for mode in ("off", "on"):
-                bridge, runner = _mock_loop(period_s, RealtimeSettings(freeze_gc=True))
-                rec = None
-                if mode == "on":
-                    rec = McapRecorder(bridge, pathlib.Path(tmp) / f"r{i}.mcap",
-                                       stats=lambda runner=runner: runner.scheduler.stats,
-                                       clock_now=runner.clock.now)
-                try:
-                    stats = runner.run(seconds)
-                finally:
-                    if rec is not None:
-                        rec.close()
+                path = pathlib.Path(tmp) / f"r{i}.mcap"
+                _, _, stats, rec = _run_mock_loop(
+                    period_s, RealtimeSettings(freeze_gc=True), seconds,
+                    (lambda b, r, path=path: McapRecorder(b, path, stats=lambda: r.scheduler.stats,
+                                                          clock_now=r.clock.now)) if mode == "on" else None)
                 smp = stats.samples()
                 lat[mode].append(smp["lateness_ns"] / 1e3)
                 pub[mode].append(smp["publish"][smp["publish"] >= 0] / 1e3)

@@ -204,6 +204,18 @@ def test_a_stalled_loop_stops_sending_watchdog(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------- the stop, step by step (in process)
+class StopAfter:
+    """A stop request after 50 checks: bounds a test if the loop runs anyway."""
+    calls = 0
+
+    def attach(self, *a):
+        pass
+
+    def __call__(self):
+        self.calls += 1
+        return "TEST" if self.calls > 50 else None
+
+
 def _service_workcell(tmp_path, zenoh_port=None):
     append = f'\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zenoh_port}"]\n' if zenoh_port else ""
     return shipped_variant(tmp_path, "dvrk-priority", SLOW_REAL_CLOCK, append=append)
@@ -330,17 +342,6 @@ def test_serve_without_every_device_active_sends_no_ready_and_exits_4(tmp_path):
     Restart=on-failure tries again, DISABLED again)."""
     wc = W.load(_service_workcell(tmp_path), {"realtime": True})
     order: list = []
-
-    class StopAfter:            # bounds the test if the loop ran anyway
-        calls = 0
-
-        def attach(self, *a):
-            pass
-
-        def __call__(self):
-            self.calls += 1
-            return "TEST" if self.calls > 50 else None
-
     svc = Service(wc, tmp_path, None, None, None, StopAfter())
     svc.notifier = RecordingNotifier(lambda: svc.bridge._devices(), order)
     svc.build()

@@ -7,33 +7,27 @@ import pytest
 from bridge import workcell as W
 from bridge.events import Code
 from bridge.service import Service
-from test_service import _service_workcell
+from test_service import StopAfter, _service_workcell
 
 
 def _threads():
     return {t.name for t in threading.enumerate() if t.is_alive()}
 
 
-class _StopAfter:
-    calls = 0
-
-    def attach(self, *a):
-        pass
-
-    def __call__(self):
-        self.calls += 1
-        return "TEST" if self.calls > 50 else None
+def _recording_service(tmp_path):
+    """A built service of the test workcell with recording on: (service, its output folder, recorder)."""
+    wc = W.load(_service_workcell(tmp_path), {"realtime": True, "recording.enabled": True})
+    out = tmp_path / "s"
+    out.mkdir()
+    svc = Service(wc, out, None, None, None, StopAfter())
+    svc.build()
+    return svc, out, svc.recorder
 
 
 def test_a_device_that_does_not_start_exits_4_with_the_recording_closed(tmp_path):
     from bridge.recording import read
 
-    wc = W.load(_service_workcell(tmp_path), {"realtime": True, "recording.enabled": True})
-    out = tmp_path / "s"
-    out.mkdir()
-    svc = Service(wc, out, None, None, None, _StopAfter())
-    svc.build()
-    rec = svc.recorder
+    svc, out, rec = _recording_service(tmp_path)
     assert rec is not None and rec._thread.is_alive()
 
     def broken():
@@ -51,12 +45,7 @@ def test_monitoring_that_fails_to_start_closes_the_recorder(tmp_path, monkeypatc
     def boom(*a, **k):
         raise RuntimeError("zenoh refused")
     monkeypatch.setattr(MP, "start_monitoring", boom)
-    wc = W.load(_service_workcell(tmp_path), {"realtime": True, "recording.enabled": True})
-    out = tmp_path / "s"
-    out.mkdir()
-    svc = Service(wc, out, None, None, None, _StopAfter())
-    svc.build()
-    rec = svc.recorder
+    svc, out, rec = _recording_service(tmp_path)
     with pytest.raises(RuntimeError):
         svc.run()
     assert svc.recorder is None and not rec._thread.is_alive()
@@ -71,7 +60,7 @@ def test_a_recording_that_cannot_be_opened_leaves_no_tap_on_the_bridge(tmp_path)
                                               "recording.path": str(taken)})
     out = tmp_path / "s"
     out.mkdir()
-    svc = Service(wc, out, None, None, None, _StopAfter())
+    svc = Service(wc, out, None, None, None, StopAfter())
     svc.build()
     assert svc.recorder is None
     assert any(e.code is Code.RECORDER_ERROR for e in svc.bridge.events)

@@ -612,20 +612,21 @@ class Can402Slave(SlaveDevice):
         quick-stop (review F1). RuntimeError (the fault) after every bus had its turn."""
         failed = None
         for link, axes in self._link_axes:
-            what = f"bus {link.name}"
+            at = None                  # the axis being sent; "sync", "flush" after them (for the message)
             try:
                 link.hold()
-                for ax in axes:
-                    what = f"RPDO1 to {ax.label}"
-                    link.send(P.RPDO1_BASE + ax.node, P.encode_rpdo(ax.controlword, ax.target))
+                for at in axes:
+                    link.send(P.RPDO1_BASE + at.node, P.encode_rpdo(at.controlword, at.target))
                     self.rpdos_sent += 1
-                what = f"SYNC on bus {link.name}"
+                at = "sync"
                 link.send(P.SYNC_ID, b"")
                 self.syncs_sent += 1
-                what = f"RPDOs and SYNC on bus {link.name}"
+                at = "flush"
                 link.flush()
             except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue), a lost link
                 link.discard()         # nothing of this bus stays held for a later write
+                what = (f"bus {link.name}" if at is None else f"SYNC on bus {link.name}" if at == "sync" else
+                        f"RPDOs and SYNC on bus {link.name}" if at == "flush" else f"RPDO1 to {at.label}")
                 self._trip(f"{what}: send failed: {exc}")
                 failed = failed or self._fault
         if failed is not None:
