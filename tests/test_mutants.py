@@ -5,6 +5,7 @@ in controllers/constraints.py, controllers/qp.py, controllers/quaternion.py and
 controllers/geometry.py. Deterministic (fixed seeds and states), a few seconds in all.
 """
 import types
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -319,6 +320,62 @@ def test_a_non_finite_solution_is_non_finite_output_and_resets_the_warm_start(mo
         res = qp.step(sc.q0, t, r)
         assert res.ok is False and res.status == "non_finite_output" and res.solver == "osqp"
         assert np.array_equal(res.qdot, np.zeros(qp.n)) and len(resets) == 1
+
+
+def _infant_step_targets(sc):
+    t, r = sc.home_targets()
+    return [t[0] + [0.003, 0.0, 0.001], t[1] + [0.0, 0.004, 0.0]], r
+
+
+def test_a_solve_cut_at_max_iter_is_continued_next_cycle_not_restarted():
+    """With the fallback off, a step stopped at max_iter keeps OSQP's iterates: the next cycle
+    (the same problem) goes on from them and converges within max_iter, where a cold start
+    would stop at max_iter again. This is what makes a time or iteration budget that ran out
+    cost one held cycle, not every cycle after it (the warm start is reset only after an
+    infeasibility certificate)."""
+    sc = infant_scene()
+    td, r = _infant_step_targets(sc)
+    cold = sc.make_qp().step(sc.q0, td, r)
+    assert cold.ok and cold.iterations >= 20
+    budget = cold.iterations // 2
+    sc.config = replace(sc.config, max_iter=budget, fallback=False)
+    qp = sc.make_qp()
+    first = qp.step(sc.q0, td, r)
+    assert first.ok is False and first.status == "max_iterations" and first.iterations == budget
+    again = sc.make_qp()
+    again.step(sc.q0, td, r)
+    again.solver.warm_start(x=again.zero, y=np.zeros(again.m + again.n))  # what a reset would do
+    redo = again.step(sc.q0, td, r)
+    assert redo.iterations == budget and redo.status != "solved"            # reset: the budget again
+    second = qp.step(sc.q0, td, r)
+    assert second.ok and second.status == "solved" and second.iterations < budget
+    assert np.allclose(second.qdot, cold.qdot, atol=1e-2)
+
+
+def test_after_an_infeasible_step_osqp_itself_starts_cold():
+    """The controller resets OSQP's iterates after an infeasibility certificate (their duals
+    diverge). OSQP 1.x already does so itself (``store_solution`` cold-starts x, z and y when
+    there is no solution), so the next step is bit for bit the same with the controller's reset
+    as without it: this is why the mutants that weaken that reset (docs/mutation.md, ``step``
+    73, 80, 81) are equivalent with this OSQP. If an OSQP upgrade stops doing it, this fails and
+    the controller's own reset is then the one that counts."""
+    def run(reset):
+        sc = infant_scene()
+        slab = C.PointPlane("slab", C.RobotPoint(0), [[0, 0, 1.0], [0, 0, -1.0]], [0.05, 0.05], eta_d=50.0)
+        sc.constraints = [*sc.constraints, slab]   # z >= c0 and -z >= c1: no qdot meets both
+        td, r = _infant_step_targets(sc)
+        qp = sc.make_qp()
+        if not reset:
+            qp.solver.warm_start = lambda **kw: None
+        bad = qp.step(sc.q0, td, r)
+        assert bad.ok is False and bad.status == "infeasible", bad.status
+        slab.c[:] = -1.0                           # inactive: feasible again
+        return [qp.step(sc.q0, td, r) for _ in range(3)]
+
+    with_reset, without = run(True), run(False)
+    for a, b in zip(with_reset, without):
+        assert a.ok and (a.status, a.iterations, a.solver) == (b.status, b.iterations, b.solver)
+        assert np.array_equal(a.qdot, b.qdot)
 
 
 def test_a_failed_step_still_reports_the_tracking_errors():
