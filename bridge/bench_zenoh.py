@@ -163,9 +163,10 @@ def _end_to_end(fake_stats: dict) -> dict:
     entries = list(probe.get("servo_jp", {}).values())
     lat, src = _latencies(entries, delivered=True)
     polled, _ = _latencies(entries, delivered=False)
-    published = []
+    published, puts = [], []
     for entry in probe.get("measured_cp", {}).values():
         published.append(np.array(entry.get("stamp_s", [])))
+        puts.append(np.array(entry.get("put_s", [])))
     lost = 0
     if src.size:
         named = set(np.round(src, 9).tolist())
@@ -173,7 +174,23 @@ def _end_to_end(fake_stats: dict) -> dict:
             st = np.round(stamps, 9)
             window = st[(st >= src.min()) & (st <= src.max())]
             lost += int(sum(1 for x in window.tolist() if x not in named))
-    return {"samples": int(lat.size), "lost": lost, "end_to_end_us": _pcts(lat), "end_to_end_polled_us": _pcts(polled)}
+    return {"samples": int(lat.size), "lost": lost, "end_to_end_us": _pcts(lat), "end_to_end_polled_us": _pcts(polled),
+            **_split(lat, src, published, puts)}
+
+
+def _split(lat: np.ndarray, src: np.ndarray, published, puts) -> dict:
+    """The end to end of each named sample in two parts: ``fake_stamp_to_put_us``, the fake's own
+    delay from a master sample's stamp to its put returning (the fake's cycle, not the bridge), and
+    ``put_to_arrival_us``, the rest (zenoh both ways and the bridge: read phase, cycle, write)."""
+    if not lat.size or not published:
+        return {}
+    stamps, put = np.concatenate(published), np.concatenate(puts)
+    if stamps.size != put.size or not stamps.size:
+        return {}
+    delay = dict(zip(np.round(stamps, 9).tolist(), ((put - stamps) * 1e6).tolist()))
+    d = np.array([delay.get(x, np.nan) for x in np.round(src, 9).tolist()])
+    keep = np.isfinite(d)
+    return {"fake_stamp_to_put_us": _pcts(d[keep]), "put_to_arrival_us": _pcts(lat[keep] - d[keep])}
 
 
 def zenoh(seconds: float = 10.0, period_s: float = 0.001, realtime: bool = False) -> dict:

@@ -1132,14 +1132,17 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
             if (a.bus, a.node) in nodes:
                 err(f"{q}.node", f"node {a.node} on bus {a.bus!r} is already {nodes[(a.bus, a.node)]}", a.node)
             nodes.setdefault((a.bus, a.node), q)
+            if a.node == wc.can.bridge_node:
+                err(f"{q}.node", f"node {a.node} is the bridge's own heartbeat node (can.bridge_node): give the "
+                    "drive another node id or set can.bridge_node to one no drive has", a.node)
             on_bus[a.bus].append((a, r.device.velocity_pdo))
     T = wc.loop.period_s
     for j, b in enumerate(wc.can.buses):
-        load = can402.bus_load(b.name, b.bitrate, T, on_bus[b.name])
+        load = can402.bus_load(b.name, b.bitrate, T, on_bus[b.name], wc.can.bridge_heartbeat_ms)
         if load.load > can402.BUS_LOAD_LIMIT:
             err(f"can.buses[{j}]", f"bus {b.name!r} would be loaded {load.load * 100:.1f} % at {1.0 / T:g} Hz "
-                f"({load.axes} axes, {load.bits_per_s / 1e3:.0f} kbit/s of {b.bitrate / 1e3:g}: RPDO, TPDOs, SYNC "
-                f"and heartbeats, worst-case bit stuffing), more than {can402.BUS_LOAD_LIMIT * 100:.0f} %: "
+                f"({load.axes} axes, {load.bits_per_s / 1e3:.0f} kbit/s of {b.bitrate / 1e3:g}: RPDO, TPDOs, SYNC, "
+                f"the drives' and the bridge's heartbeats, worst-case bit stuffing), more than {can402.BUS_LOAD_LIMIT * 100:.0f} %: "
                 + load.advice(T), f"{load.load * 100:.1f} %")
 
 
@@ -1153,7 +1156,8 @@ def can_bus_loads(wc: Workcell) -> list:
         if r.device.driver == "can402":
             for a in r.device.axes:
                 on_bus.setdefault(a.bus, []).append((a, r.device.velocity_pdo))
-    return [can402.bus_load(b.name, b.bitrate, wc.loop.period_s, on_bus[b.name]) for b in wc.can.buses]
+    return [can402.bus_load(b.name, b.bitrate, wc.loop.period_s, on_bus[b.name], wc.can.bridge_heartbeat_ms)
+            for b in wc.can.buses]
 
 
 # ----------------------------------------------------------------------------- shipped files

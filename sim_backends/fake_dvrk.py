@@ -971,6 +971,7 @@ class FakeDvrk:
                 op = plan.operator
             self.masters.append(FakeMaster(m.name, m.device, op, opt.hand_stiffness, log, probe_capacity))
         self.devices: list[_Device] = [*self.arms, *self.masters]
+        self._cycle_order: list[_Device] = [*self.masters, *self.arms]
         self.joys: dict[str, _Joy] = {}
         for fm in self.masters:
             s, k = fm.settings, fm.keys
@@ -1156,7 +1157,9 @@ class FakeDvrk:
             if periodic:
                 last["state"] = n
             lap("read")
-            for d in self.devices:
+            # the masters first: their samples (stamped at the start of this cycle) then go out
+            # before the arms' servo work, as a dVRK publishes a reading soon after taking it
+            for d in self._cycle_order:
                 d.cycle(now, wall, data, periodic)
             for j in self.joys.values():
                 j.publish(wall, periodic)

@@ -2,7 +2,8 @@
 
 Each ``SimDrive`` is one CANopen node: NMT (start, stop, pre-operational, resets), an expedited
 SDO server for the objects the ``can402`` driver uses (PDO communication and mapping, 0x6060 /
-0x6061, 0x1017, 0x6064, 0x606C, 0x6065), the 402 statusword state machine driven by the
+0x6061, 0x1016, 0x1017, 0x6064, 0x606C, 0x6065), a heartbeat consumer (0x1016:1: the watched node
+silent beyond its time is EMCY 0x8130 and a FAULT), the 402 statusword state machine driven by the
 controlword, cyclic synchronous position following through the servo model of the simulated
 scenarios (``sim_backends.servo.servo_step``, critically damped at ``bandwidth_hz``, in encoder
 counts), heartbeats, TPDOs on SYNC (built from their mapping), RPDOs (unpacked by their mapping),
@@ -58,7 +59,7 @@ from sim_backends.servo import servo_step
 
 _OBJECT_SIZE = {P.CONTROLWORD: 2, P.STATUSWORD: 2, P.MODES_OF_OPERATION: 1, P.MODES_DISPLAY: 1,
                 P.POSITION_ACTUAL: 4, P.VELOCITY_ACTUAL: 4, P.TARGET_POSITION: 4, 0x6065: 4,
-                P.HEARTBEAT_PRODUCER: 2}
+                P.HEARTBEAT_PRODUCER: 2, P.HEARTBEAT_CONSUMER: 4}
 _SIGNED = {P.MODES_OF_OPERATION, P.MODES_DISPLAY, P.POSITION_ACTUAL, P.VELOCITY_ACTUAL, P.TARGET_POSITION}
 _READ_ONLY = {P.STATUSWORD, P.MODES_DISPLAY, P.POSITION_ACTUAL, P.VELOCITY_ACTUAL}
 _PDO_COMM = {P.RPDO1_COMM: P.RPDO1_BASE, P.TPDO1_COMM: P.TPDO1_BASE, P.TPDO2_COMM: P.TPDO2_BASE}
@@ -90,6 +91,8 @@ class SimDrive:
         self.injected: set[str] = set()
         self.sync_t = None
         self.hb_t = None
+        self.watched_t = None           # the last heartbeat of the node 0x1016:1 watches (None: not yet)
+        self.watch_events = 0           # heartbeat consumer timeouts (each an EMCY 0x8130 and a FAULT)
         self.syncs = 0
         self.rpdos = 0
         self.targets: list[int] = []    # every target received in an RPDO while enabled (tests)
@@ -100,6 +103,7 @@ class SimDrive:
             (P.TPDO2_COMM, 1): P.PDO_INVALID | (P.TPDO2_BASE + n), (P.TPDO2_COMM, 2): 0xFF,
             (P.RPDO1_MAP, 0): 0, (P.TPDO1_MAP, 0): 0, (P.TPDO2_MAP, 0): 0,
             (P.MODES_OF_OPERATION, 0): 0, (P.MODES_DISPLAY, 0): 0, (P.HEARTBEAT_PRODUCER, 0): 0,
+            (P.HEARTBEAT_CONSUMER, 0): 1, (P.HEARTBEAT_CONSUMER, 1): 0,
             (P.CONTROLWORD, 0): 0, (P.TARGET_POSITION, 0): int(position), (0x6065, 0): 0x7FFFFFFF,
         }
 
@@ -149,6 +153,13 @@ class SimDrive:
             self._sdo(data)
         elif cob == self.od[(P.RPDO1_COMM, 1)] and self.nmt == P.HB_OPERATIONAL:
             self._rpdo(data)
+        elif (cob & ~0x7F) == P.HEARTBEAT_BASE and len(data) == 1 and self._watched() == (cob & 0x7F, True):
+            self.watched_t = now        # the watch (re)starts with the watched node's heartbeat
+
+    def _watched(self) -> tuple[int, bool]:
+        """(the node 0x1016:1 watches, whether a consumer time is set)."""
+        e = self.od[(P.HEARTBEAT_CONSUMER, 1)]
+        return (e >> 16) & 0x7F, bool(e & 0xFFFF)
 
     def _nmt(self, cmd: int) -> None:
         new = {P.NMT_START: P.HB_OPERATIONAL, P.NMT_STOP: P.HB_STOPPED, P.NMT_PRE_OP: P.HB_PRE_OP,
@@ -221,7 +232,11 @@ class SimDrive:
             return 0
         if (index, sub) not in self.od:
             return 0x06020000
+        if index == P.HEARTBEAT_CONSUMER and sub == 0:
+            return 0x06010002        # the number of entries is read-only
         self.od[(index, sub)] = value
+        if index == P.HEARTBEAT_CONSUMER:
+            self.watched_t = None    # a new watch starts with the next heartbeat
         return 0
 
     def _mapped(self, map_index: int) -> list[tuple[int, int, int]]:
@@ -298,8 +313,22 @@ class SimDrive:
             if abs(self.ref - self.q) > self.od[(0x6065, 0)]:
                 self._fault(P.SW_FOLLOWING_ERROR, 0x8611, 0x21)
 
+    def watch_deadline(self) -> float | None:
+        """When the watched node's heartbeat is overdue (None: no watch running)."""
+        ms = self.od[(P.HEARTBEAT_CONSUMER, 1)] & 0xFFFF
+        if not ms or self.watched_t is None:
+            return None
+        return self.watched_t + ms * 1e-3
+
     def tick(self, now: float) -> None:
-        """Heartbeat production (0x1017 ms)."""
+        """The heartbeat consumer (0x1016:1: a watched node silent beyond its time is an EMCY
+        0x8130 and a FAULT, the drive holding where it is; the watch then waits for the next
+        heartbeat), and heartbeat production (0x1017 ms)."""
+        due = self.watch_deadline()
+        if due is not None and now > due:
+            self.watched_t = None
+            self.watch_events += 1
+            self._fault(0, P.EMCY_HEARTBEAT, 0x11)
         period = self.od[(P.HEARTBEAT_PRODUCER, 0)] * 1e-3
         if not period or "heartbeat_loss" in self.injected:
             return
@@ -308,7 +337,7 @@ class SimDrive:
             self.send(P.HEARTBEAT_BASE + self.node, bytes([self.nmt]))
 
     def reset_time(self) -> None:
-        self.sync_t = self.hb_t = None
+        self.sync_t = self.hb_t = self.watched_t = None
 
 
 class SimCanNetwork:
@@ -375,8 +404,10 @@ class SimCanNetwork:
     @contextlib.contextmanager
     def serving(self, interval_s: float = 0.0005):
         """Answer from a thread (real time) while the block runs: for the driver's blocking
-        set-up. The drives' time base restarts afterwards."""
+        set-up. The drives' time base restarts before and afterwards."""
         stop = threading.Event()
+        for d in self.all_drives():      # no time carried over from the caller's clock
+            d.reset_time()
 
         def run():
             while not stop.is_set():
@@ -419,6 +450,9 @@ class SimCanNetwork:
                 period = d.od[(P.HEARTBEAT_PRODUCER, 0)] * 1e-3
                 if period and "heartbeat_loss" not in d.injected:
                     wait = min(wait, 0.0 if d.hb_t is None else d.hb_t + period - now)
+                due = d.watch_deadline()
+                if due is not None:
+                    wait = min(wait, due - now + 1e-4)
             try:
                 m = recv(timeout=max(wait, 0.0))
             except Exception:          # the bus was shut down under us (close)

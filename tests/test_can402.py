@@ -121,6 +121,7 @@ def test_configure_maps_the_pdos_sets_csp_and_heartbeat_and_activate_enables_wit
                 assert [d.od[(P.TPDO2_MAP, s)] for s in range(2)] == [1, 0x606C0020]
                 assert d.od[(P.MODES_OF_OPERATION, 0)] == 8 and d.od[(P.MODES_DISPLAY, 0)] == 8
                 assert d.od[(P.HEARTBEAT_PRODUCER, 0)] == 10       # 30 ms timeout / 3
+                assert d.od[(P.HEARTBEAT_CONSUMER, 1)] == (127 << 16) | 200   # watches the bridge, 200 ms
                 # no jump: every target the drive got while enabled is where it stood
                 assert d.targets and set(d.targets) == {before[n][1]}
         snap = dev.read(1.0)
@@ -340,8 +341,9 @@ def test_seven_axes_at_1khz_on_one_1mbit_bus_are_rejected_naming_the_bus_its_loa
     with pytest.raises(W.ConfigError) as info:
         W.parse(data, "run.toml", base_dir=CONFIGS)
     text = str(info.value)
-    # 7 x (115 + 115 + 95) + 55 bits per 1 ms cycle + 7 heartbeats of 65 bits every 10 ms
-    load = (7 * 325 + 55) * 1000 + 7 * 6500
+    # 7 x (115 + 115 + 95) + 55 bits per 1 ms cycle + 7 heartbeats of 65 bits every 10 ms + the
+    # bridge's heartbeat of 65 bits every 50 ms
+    load = (7 * 325 + 55) * 1000 + 7 * 6500 + 65 * 20
     assert f"run.toml: can.buses[0]: bus 'left-a' would be loaded {load / 1e4:.1f} % at 1000 Hz (7 axes" in text
     assert "put at most 2 axes on it (move 5 to another bus)" in text
     assert "or set velocity_pdo = false" in text
@@ -354,7 +356,12 @@ def test_the_shipped_split_config_is_accepted_with_its_loads():
     for b in wc.can.buses:
         axes = [(a, r.device.velocity_pdo) for r in wc.robots for a in r.device.axes if a.bus == b.name]
         loads[b.name] = S.bus_load(b.name, b.bitrate, wc.loop.period_s, axes).load
+    # the bridge's heartbeat: 65 bits every 50 ms, 0.13 % of 1 Mbit/s on each bus
+    loads_hb = {name: S.bus_load(name, 1_000_000, wc.loop.period_s, [(a, True) for r in wc.robots for a in r.device.axes
+                                                                      if a.bus == name], wc.can.bridge_heartbeat_ms).load
+                for name in loads}
     assert loads == pytest.approx({"left-a": 0.7035, "left-b": 0.5345, "right-a": 0.7035, "right-b": 0.5345}, abs=1e-4)
+    assert loads_hb == pytest.approx({k: v + 0.0013 for k, v in loads.items()}, abs=1e-4)
     assert max(loads.values()) <= S.BUS_LOAD_LIMIT
 
 
@@ -370,6 +377,8 @@ def test_the_shipped_split_config_is_accepted_with_its_loads():
     (lambda d: d["robots"][0]["device"]["axes"][0].update(lead_m=0.002), "robots[0].device.axes[0].lead_m",
      "joint 1 is revolute: drop lead_m"),
     (lambda d: d.pop("can"), "can", "a workcell with can402 robots needs a [can] section"),
+    (lambda d: d["can"].update(bridge_node=4), "robots[0].device.axes[3].node",
+     "node 4 is the bridge's own heartbeat node (can.bridge_node)"),
 ])
 def test_can_rules_of_the_whole_file(change, key, message):
     data = _data()
@@ -587,3 +596,109 @@ def test_a_run_that_starts_disabled_leaves_no_drive_energized_and_enables_on_req
     r.until(lambda: r.b.state not in (TeleopState.DISABLED, TeleopState.ENABLING), 2000, "enabled")
     for dev in r.system.slaves:
         assert {ax.state for ax in dev.axes} == {P.State.OPERATION_ENABLED}, dev.name
+
+
+# ----------------------------------------------------------------------------- the drives watch the bridge
+def _bridge_beats(rig):
+    """Times (sim clock) at which the drives took the bridge's heartbeat, per drive."""
+    return {(bus, d.node): d.watched_t for bus, ds in rig.net.drives.items() for d in ds}
+
+
+def test_configure_sets_every_drive_to_watch_the_bridge_and_the_loop_sends_the_heartbeat(rig):
+    """0x1016:1 = node 127 << 16 | 200 ms on every drive; the watch starts only with the loop's
+    first heartbeat (nothing during the set-up), then one heartbeat per bus every 50 ms (a quarter
+    of 200 ms): 25 cycles at the shipped 2 ms."""
+    with rig.net.serving():
+        assert rig.b.startup(), [e.message for e in rig.b.events]
+    drives = rig.net.all_drives()
+    assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in drives} == {(127 << 16) | 200}
+    assert all(d.watched_t is None for d in drives)           # not watching before the loop
+    rig.b.enable()
+    seen = []
+    for _ in range(110):
+        rig.cycle(1)
+        beats = set(_bridge_beats(rig).values())
+        assert len(beats) == 1                                 # every drive of every bus took each one
+        seen.append(beats.pop())
+    times = sorted({t for t in seen if t is not None})
+    # the first with the first cycle's frames (the second read: the bridge writes nothing while
+    # ENABLING, its cycle goes out then), then every 50 ms
+    assert times == pytest.approx([1.002, 1.052, 1.102, 1.152, 1.202], abs=1e-9)
+    per_robot_buses = [len(dev.links) for dev in rig.system.slaves]
+    assert [dev.heartbeats_sent for dev in rig.system.slaves] == [5 * n for n in per_robot_buses]
+    assert not any(d.watch_events for d in drives)
+
+
+def test_a_bridge_that_stops_leaves_every_drive_faulted_within_the_watch_time(rig):
+    """The bridge's loop stops (a crash, a hang) while following: every drive, of both robots,
+    holds where it is and faults (EMCY 0x8130) once 200 ms have passed since the last heartbeat,
+    and not before. The drives' EMCY is what the bridge reports when its loop runs again, and an
+    enable recovers (the watch starts again with the next heartbeat)."""
+    _following(rig)
+    drives = rig.net.all_drives()
+    last = max(_bridge_beats(rig).values())
+    assert all(d.state is P.State.OPERATION_ENABLED for d in drives)
+    t = 1.0 + rig.k * rig.dt
+    while t < last + 0.2 - 1e-6:                               # the drives alone, no bridge cycle
+        rig.net.pump(t)
+        t += rig.dt
+    assert all(d.state is P.State.OPERATION_ENABLED for d in drives) and not any(d.watch_events for d in drives)
+    rig.net.pump(last + 0.2 + 1e-3)
+    assert all(d.state is P.State.FAULT and d.watch_events == 1 for d in drives)
+    assert all(d.ref == d.q for d in drives)                   # holding where it is
+    rig.k = int(round((last + 0.2 + 2e-3 - 1.0) / rig.dt))     # the bridge's loop again, later
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    faults = [e.message for e in rig.b.events if e.level is Level.FAULT]
+    assert len(faults) == 1 and "EMCY 0x8130 life guard or heartbeat error" in faults[0], faults
+    rig.b.enable()
+    rig.until(lambda: rig.b.state in (TeleopState.ALIGNING, TeleopState.FOLLOWING), 2000, "re-enabled")
+    assert all(d.state is P.State.OPERATION_ENABLED for d in drives)
+    rig.cycle(200)                                              # 0.4 s: heartbeats again, no new fault
+    assert all(d.watch_events == 1 for d in drives) and rig.b.state is not TeleopState.FAULT
+
+
+def test_an_orderly_stop_clears_the_watch_so_no_drive_faults_afterwards(rig):
+    _following(rig)
+    for dev in rig.system.slaves:
+        with rig.net.serving():
+            assert dev.deactivate().ok, dev.status.message
+    drives = rig.net.all_drives()
+    assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in drives} == {0}
+    rig.net.pump(1.0 + rig.k * rig.dt + 5.0)
+    assert not any(d.watch_events for d in drives) and not any(d.state is P.State.FAULT for d in drives)
+
+
+def test_with_the_watch_off_no_heartbeat_is_sent_and_0x1016_is_cleared():
+    data = _data()
+    data["can"]["bridge_heartbeat_timeout_s"] = 0.0
+    rig = Rig(W.parse(data, "infant-can.toml", base_dir=CONFIGS))
+    try:
+        for d in rig.net.all_drives():
+            d.od[(P.HEARTBEAT_CONSUMER, 1)] = (127 << 16) | 100    # a drive left watching by an earlier run
+        _following(rig)
+        assert [dev.heartbeats_sent for dev in rig.system.slaves] == [0, 0]
+        assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in rig.net.all_drives()} == {0}
+    finally:
+        rig.close()
+
+
+def test_the_sim_drives_watch_starts_with_the_watched_nodes_heartbeat_only():
+    d = sim_can.SimDrive(3)
+    sent = []
+    d.send = lambda cob, data: sent.append((cob, bytes(data)))
+    d._write(P.HEARTBEAT_CONSUMER, 1, (0x7F << 16) | 100)
+    assert d._write(P.HEARTBEAT_CONSUMER, 0, 2) == 0x06010002     # the count is read-only
+    d.tick(10.0)
+    assert d.watch_deadline() is None                              # no heartbeat yet: not watching
+    d.on_frame(P.HEARTBEAT_BASE + 0x7E, bytes([5]), 10.0)          # another node's heartbeat
+    d.on_frame(P.HEARTBEAT_BASE + 0x7F, bytes([5, 0]), 10.0)       # wrong DLC
+    assert d.watch_deadline() is None
+    d.on_frame(P.HEARTBEAT_BASE + 0x7F, bytes([5]), 10.0)
+    assert d.watch_deadline() == pytest.approx(10.1)
+    d.tick(10.1)
+    assert d.state is not P.State.FAULT and not sent
+    d.tick(10.1001)
+    assert d.state is P.State.FAULT and d.watch_events == 1
+    assert sent == [(P.EMCY_BASE + 3, (0x8130).to_bytes(2, "little") + bytes([0x11]) + bytes(5))]
+    d.tick(20.0)                                                   # one event per silence
+    assert d.watch_events == 1 and len(sent) == 1

@@ -396,8 +396,8 @@ def test_a_loopback_bus_is_tcp_on_127_0_0_1_only(channel, ok):
 @real_clock_retry()
 def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_sim_can_goes(tmp_path):
     """The shipped infant-can workcell (loopback buses) against SimCanServer in this process, the
-    driver's own read and write on the real clock at 5 ms for 0.5 s: every cycle answered, the
-    drives follow a commanded motion; then sim-can closes: FAULT naming the bus within 3 cycles,
+    driver's own read and write on the real clock at 5 ms for 0.5 s and 0.2 s holding: every cycle
+    answered, the drives follow a commanded motion; then sim-can closes: FAULT naming the bus within 3 cycles,
     every axis told to quick-stop."""
     from bridge import assemble as A
     from drivers.base import SlaveCommand
@@ -420,16 +420,15 @@ def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_
         q0 = [np.array([ax.to_si(ax.target) for ax in d.axes]) for d in devs]     # where activate left them
         n0 = [d.read(time.monotonic()).seq for d in devs]
         period, cycles, t_next = 0.005, 100, time.monotonic()
-        for k in range(cycles):
+        for k in range(cycles + 40):                               # then 0.2 s holding, to settle
             now = time.monotonic()
             for d, q in zip(devs, q0):
                 d.read(now)
                 target = q.copy()
-                target[0] += 0.02 * (k + 1) / cycles               # 20 mrad over the run on joint 1
+                target[0] += 0.02 * min(k + 1, cycles) / cycles    # 20 mrad over the run on joint 1
                 d.write(now, SlaveCommand(target, np.zeros_like(target)))
             t_next += period
             time.sleep(max(t_next - time.monotonic(), 0.0))
-        time.sleep(0.2)
         snaps = [d.read(time.monotonic()) for d in devs]
         assert all(d.fault_reason is None for d in devs), [d.fault_reason for d in devs]
         assert all(s.seq - n > 0.8 * cycles for s, n in zip(snaps, n0)), [(s.seq, n) for s, n in zip(snaps, n0)]

@@ -5,8 +5,9 @@ Set-up (blocking, before the loop; each step has a timeout and an error naming t
 and the step): ``configure`` opens the buses and, per axis, sends NMT pre-operational, maps
 RPDO1 = controlword 0x6040 + target position 0x607A, TPDO1 = statusword 0x6041 + position actual
 0x6064 and (``velocity_pdo``) TPDO2 = velocity actual 0x606C, both sent on every SYNC, sets
-0x6060 = 8 and checks 0x6061, sets the heartbeat producer 0x1017, and starts the node (NMT
-operational, confirmed by its heartbeat). ``activate`` reads each position, sets the target to it
+0x6060 = 8 and checks 0x6061, sets the heartbeat producer 0x1017 and the drive's watch on the
+bridge (heartbeat consumer 0x1016:1: node ``can.bridge_node``, ``can.bridge_heartbeat_timeout_s``),
+and starts the node (NMT operational, confirmed by its heartbeat). ``activate`` reads each position, sets the target to it
 and walks the 402 state machine to OPERATION ENABLED with PDOs (no jump: the target is the actual
 position at every step). The SDOs are expedited, written here on python-can: the ``canopen``
 library is not used (its 402 state changes block for up to a second, and the driver needs only a
@@ -14,7 +15,10 @@ dozen standard objects, so no EDS file is read).
 
 Each cycle, from the loop, never blocking: ``read`` drains the buses (``recv(timeout=0)``) and
 takes the TPDOs that answered the previous SYNC; ``write`` sends each axis its RPDO and each bus one
-SYNC: the bridge's loop is the SYNC producer. A cycle whose write did not happen (the bridge
+SYNC: the bridge's loop is the SYNC producer. Every quarter of ``bridge_heartbeat_timeout_s`` the
+cycle also carries the bridge's heartbeat on each bus: a bridge that dies or hangs leaves every
+drive FAULT (EMCY 0x8130) within that time, not energized at its last target. The watch starts
+with the first heartbeat, from the loop, and an orderly deactivate clears it (0x1016:1 = 0). A cycle whose write did not happen (the bridge
 disabled, say) gets its RPDOs (the held target) and SYNC at the next read, so the drives' TPDOs
 and the watchdogs keep going. A joint sample is published (new ``seq``, stamped with the read
 that took it: its arrival, within one period of the SYNC it answered) only when every axis
@@ -322,6 +326,11 @@ class Can402Slave(SlaveDevice):
         self.syncs_sent = 0
         self.rpdos_sent = 0
         self._sdo_wait: tuple | None = None   # (bus, cob) an SDO answer is awaited on
+        # the bridge's own heartbeat, which every drive watches (0x1016:1): sent from the loop only
+        self._hb_cob = P.HEARTBEAT_BASE + can.bridge_node
+        self._hb_period = can.bridge_heartbeat_ms * 1e-3
+        self._hb_next: float | None = None    # when the next one is due (None: at the next cycle)
+        self.heartbeats_sent = 0
 
     # ------------------------------------------------------------------ set-up (blocking)
     def on_configure(self) -> None:
@@ -359,7 +368,8 @@ class Can402Slave(SlaveDevice):
                 ]
             steps += [(P.MODES_OF_OPERATION, 0, P.MODE_CSP, 1, "mode of operation 0x6060 = 8 (CSP)"),
                       (P.HEARTBEAT_PRODUCER, 0, ax.spec.heartbeat_ms, 2,
-                       f"heartbeat producer 0x1017 = {ax.spec.heartbeat_ms} ms")]
+                       f"heartbeat producer 0x1017 = {ax.spec.heartbeat_ms} ms"),
+                      self._consumer_step(self.can.bridge_consumer_ms)]
             for index, sub, value, size, what in steps:
                 self._sdo_write(ax, index, sub, value, size, what, t)
             mode = self._sdo_read(ax, P.MODES_DISPLAY, 0, "mode display 0x6061", t)
@@ -375,6 +385,15 @@ class Can402Slave(SlaveDevice):
                        f"{ax.label} (last: {P.HB_NAMES.get(ax.hb_state, 'none') if ax.hb_state is not None else 'none'})"
                        for ax in self.axes if ax.hb_state != P.HB_OPERATIONAL)
                    + f" within {self.can.state_timeout_s:g} s")
+
+    def _consumer_step(self, ms: int) -> tuple:
+        """The SDO step that sets (ms > 0) or clears (0) the drive's watch on the bridge's
+        heartbeat. The watch starts with the first heartbeat, which the loop sends: the set-up
+        and the wait before the loop starts are not watched."""
+        node = self.can.bridge_node
+        return (P.HEARTBEAT_CONSUMER, 1, (node << 16) | ms if ms else 0, 4,
+                f"heartbeat consumer 0x1016:1 = node {node}, {ms} ms (the drive watches the bridge)" if ms else
+                "heartbeat consumer 0x1016:1 = 0 (the drive no longer watches the bridge)")
 
     def on_activate(self) -> None:
         """Target = actual position on every axis, then the 402 walk to OPERATION ENABLED by PDOs."""
@@ -611,6 +630,10 @@ class Can402Slave(SlaveDevice):
         theirs this cycle: a lost bus never keeps the drives on the arm's other bus from the
         quick-stop (review F1). RuntimeError (the fault) after every bus had its turn."""
         failed = None
+        # the bridge's heartbeat, from the loop only (the drives' watch starts with the first one)
+        beat = self._loop_started and self._hb_period > 0.0 and (self._hb_next is None or now >= self._hb_next - 1e-6)
+        if beat:
+            self._hb_next = now + self._hb_period
         for link, axes in self._link_axes:
             at = None                  # the axis being sent; "sync", "flush" after them (for the message)
             try:
@@ -618,6 +641,10 @@ class Can402Slave(SlaveDevice):
                 for at in axes:
                     link.send(P.RPDO1_BASE + at.node, P.encode_rpdo(at.controlword, at.target))
                     self.rpdos_sent += 1
+                if beat:
+                    at = "heartbeat"
+                    link.send(self._hb_cob, bytes([P.HB_OPERATIONAL]))
+                    self.heartbeats_sent += 1
                 at = "sync"
                 link.send(P.SYNC_ID, b"")
                 self.syncs_sent += 1
@@ -626,7 +653,8 @@ class Can402Slave(SlaveDevice):
             except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue), a lost link
                 link.discard()         # nothing of this bus stays held for a later write
                 what = (f"bus {link.name}" if at is None else f"SYNC on bus {link.name}" if at == "sync" else
-                        f"RPDOs and SYNC on bus {link.name}" if at == "flush" else f"RPDO1 to {at.label}")
+                        f"RPDOs and SYNC on bus {link.name}" if at == "flush" else
+                        f"the bridge's heartbeat on bus {link.name}" if at == "heartbeat" else f"RPDO1 to {at.label}")
                 self._trip(f"{what}: send failed: {exc}")
                 failed = failed or self._fault
         if failed is not None:
@@ -642,6 +670,7 @@ class Can402Slave(SlaveDevice):
         if not self._loop_started:         # first read of the loop: the bridge clock starts here
             self._loop_started = True
             self._sync_t = self._write_t = now
+            self._hb_next = None
             for ax in self.axes:
                 ax.hb_t = now
                 ax.sample_t = None
@@ -742,6 +771,24 @@ class Can402Slave(SlaveDevice):
                 self._send_cycle(time.monotonic())
             except RuntimeError:
                 pass
+        self._unwatch()
+
+    def _unwatch(self) -> None:
+        """An orderly stop: the drives stop watching the bridge's heartbeat, which ends now (else
+        each would fault a moment after a clean shutdown). Best effort: a bus that is lost, or an
+        axis that does not answer, ends it (their drives then fault on the missing heartbeat,
+        which is safe); the last failure is a notice."""
+        if not self._loop_started or self.can.bridge_consumer_ms <= 0:
+            return
+        index, sub, value, size, what = self._consumer_step(0)
+        for ax in self.axes:
+            if ax.link.bus is None or ax.link.lost is not None:
+                continue
+            try:
+                self._sdo_write(ax, index, sub, value, size, what, min(self.can.sdo_timeout_s, 0.1))
+            except CanSetupError as exc:
+                self._notices.append(f"{exc}; the drives left will fault when the bridge's heartbeat stops")
+                return
 
     def on_shutdown(self) -> None:
         for link in self.links.values():

@@ -5,7 +5,8 @@ joint), and the bus-load arithmetic that ``check-config`` applies to every bus.
 Bus load (``bus_load``): every cycle each axis gets one RPDO (controlword 0x6040 + target 0x607A,
 6 bytes) and answers the SYNC (0 bytes) with TPDO1 (statusword 0x6041 + position actual 0x6064, 6
 bytes) and, with ``velocity_pdo``, TPDO2 (velocity actual 0x606C, 4 bytes); every drive sends a
-1-byte heartbeat each ``heartbeat_timeout_s / HEARTBEAT_PRODUCER_DIVISOR``. A standard (11-bit)
+1-byte heartbeat each ``heartbeat_timeout_s / HEARTBEAT_PRODUCER_DIVISOR``, and the bridge one on
+each bus each ``bridge_heartbeat_timeout_s / BRIDGE_HEARTBEAT_DIVISOR``. A standard (11-bit)
 data frame of N bytes is 47 + 8 N bits before stuffing, and worst-case bit stuffing adds
 floor((34 + 8 N - 1) / 4) (the 34 + 8 N bits from start of frame to the CRC may be stuffed, one bit
 per 4 after the first): 115 bits for 6 bytes, 95 for 4, 65 for 1, 55 for a SYNC. A bus whose load
@@ -25,6 +26,9 @@ from drivers.settings import DriverSettings, Strict
 
 BUS_LOAD_LIMIT = 0.80               # of the bitrate; above it a burst of EMCY/SDO frames delays PDOs
 HEARTBEAT_PRODUCER_DIVISOR = 3      # the drive's heartbeat period: the consumer timeout / 3 (whole ms)
+# The bridge's heartbeat period: the drives' consumer time / 4 (whole ms). A quarter, not a third:
+# the bridge's producer is a loop on a general-purpose OS (jitter, pauses), not drive firmware.
+BRIDGE_HEARTBEAT_DIVISOR = 4
 CAN402_PERIOD_RANGE_S = (2.5e-4, 0.005)   # the bridge periods the driver serves (the VFI bound of the sims)
 BITRATES = (125_000, 250_000, 500_000, 800_000, 1_000_000)
 RPDO_BYTES = 6                      # controlword (2) + target position (4)
@@ -92,6 +96,26 @@ class CanSection(Strict):
     tpdo_missing_syncs: Annotated[int, Field(ge=1, le=25, description="SYNCs in a row without an axis's TPDO that "
                                              "are a FAULT; 3 for drives on a CAN bus, more only to try things over "
                                              "sim-can on a loaded machine")] = 3
+    bridge_node: Annotated[int, Field(ge=1, le=127, description="the CANopen node id of the bridge's heartbeat "
+                                      "(no drive on a bus of the workcell may have it)")] = 127
+    bridge_heartbeat_timeout_s: Annotated[float, Field(ge=0.0, le=2.0, description="s without the bridge's heartbeat "
+                                                       "after which every drive faults (its heartbeat consumer, "
+                                                       "0x1016:1, set in configure): a bridge that dies or hangs "
+                                                       "leaves no drive energized; the bridge sends one on each bus "
+                                                       "every quarter of it while its loop runs. 0: the drives do "
+                                                       "not watch the bridge (only for drives without 0x1016)")] = 0.2
+
+    @property
+    def bridge_heartbeat_ms(self) -> int:
+        """The bridge's heartbeat period on each bus (ms); 0 when the drives do not watch it."""
+        if self.bridge_heartbeat_timeout_s <= 0.0:
+            return 0
+        return max(1, int(self.bridge_heartbeat_timeout_s * 1000.0 / BRIDGE_HEARTBEAT_DIVISOR))
+
+    @property
+    def bridge_consumer_ms(self) -> int:
+        """The drives' consumer time for the bridge's heartbeat (0x1016:1, ms); 0: not watched."""
+        return int(round(self.bridge_heartbeat_timeout_s * 1000.0))
 
 
 class Can402Axis(Strict):
@@ -184,10 +208,14 @@ class BusLoad:
         return ", ".join(parts)
 
 
-def bus_load(bus: str, bitrate: int, period_s: float, axes: list[tuple[Can402Axis, bool]]) -> BusLoad:
-    """The load of ``bus`` at ``period_s`` with ``axes`` = (axis, velocity_pdo) on it."""
+def bus_load(bus: str, bitrate: int, period_s: float, axes: list[tuple[Can402Axis, bool]],
+             bridge_heartbeat_ms: int = 0) -> BusLoad:
+    """The load of ``bus`` at ``period_s`` with ``axes`` = (axis, velocity_pdo) on it, and the
+    bridge's heartbeat every ``bridge_heartbeat_ms`` (0: none) on a bus with axes."""
     cyc = frame_bits(0) + sum(axis_bits_per_cycle(v) for _, v in axes) if axes else 0
     hb = sum(frame_bits(HEARTBEAT_BYTES) / (a.heartbeat_ms * 1e-3) for a, _ in axes)
+    if axes and bridge_heartbeat_ms > 0:
+        hb += frame_bits(HEARTBEAT_BYTES) / (bridge_heartbeat_ms * 1e-3)
     per_axis = max((axis_bits_per_cycle(v) for _, v in axes), default=axis_bits_per_cycle(True))
     return BusLoad(bus, len(axes), cyc / period_s + hb, bitrate, per_axis)
 
