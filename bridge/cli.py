@@ -18,7 +18,7 @@
                          [--heartbeat-ms MS] [--script-start serve|enable] [--inject SPEC ...]
                          [--stats FILE.json]   (a fake dVRK over zenoh)
   teleop-bridge sim-can --config FILE [--bandwidth-hz HZ] [--duration S] [--inject SPEC ...]
-                        [--stats FILE.json]   (simulated CAN drives over python-can-remote)
+                        [--stats FILE.json]   (simulated CAN drives on 127.0.0.1)
 
 SIGTERM or SIGINT stops a run in order (slaves hold, masters zero force, outputs written, exit 0);
 a second one exits at once (128 + the signal number) after zeroing the masters.
@@ -892,9 +892,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--stats", help="write counters and the latency probe as JSON here at exit")
     f.set_defaults(func=_sim_dvrk)
     g = sub.add_parser("sim-can", help="simulated CiA 402 drives: serve the workcell's can402 buses to a bridge "
-                       "in another process (python-can-remote on 127.0.0.1)")
+                       "in another process (on 127.0.0.1)")
     g.add_argument("--config", required=True, help="workcell file with can402 robots whose buses are interface "
-                   "\"remote\", channel \"ws://127.0.0.1:PORT/\" (e.g. deploy/configs/infant-can.toml)")
+                   "\"loopback\", channel \"tcp://127.0.0.1:PORT\" (sim-can's own transport), or \"remote\", "
+                   "channel \"ws://127.0.0.1:PORT/\" (python-can-remote) (e.g. deploy/configs/infant-can.toml)")
     g.add_argument("--bandwidth-hz", type=_bandwidth_arg, help="the drives' servo bandwidth in Hz (default: the "
                    "workcell's [sim] servo_bandwidth_hz)")
     g.add_argument("--duration", type=_seconds_arg, help="seconds to serve (default: until SIGTERM/SIGINT)")

@@ -750,9 +750,11 @@ class SimCanServer:
         self.log(f"serving {n} drives on {len(self.net.buses)} buses, servo bandwidth "
                  f"{self.net.all_drives()[0].omega / (2 * math.pi):g} Hz; injections on stdin, one SPEC a line")
         next_status = STATUS_PERIOD_S
+        seen = {id(d): 0 for d in self.net.all_drives()}
         try:
             while True:
                 el = time.monotonic() - t0
+                self._log_watch_events(seen, el)
                 why = should_stop() if should_stop is not None else None
                 if why:
                     self.stop_reason = why if isinstance(why, str) else "stop requested"
@@ -781,6 +783,19 @@ class SimCanServer:
         return (f"frames {self.net.frames}; drives " + ", ".join(f"{v} {k}" for k, v in states.items())
                 + "; clients " + ", ".join(f"{k} {v}" for k, v in self._clients().items()))
 
+    def _log_watch_events(self, seen: dict, el: float) -> None:
+        """One line per bus whose drives faulted on the bridge's missing heartbeat since the last look."""
+        for bus, ds in self.net.drives.items():
+            new = [d for d in ds if d.watch_events != seen[id(d)]]
+            if not new:
+                continue
+            for d in new:
+                seen[id(d)] = d.watch_events
+            e = new[0].od[(P.HEARTBEAT_CONSUMER, 1)]
+            self.log(f"t={el:.3f} s: bus {bus}: the bridge's heartbeat (node {(e >> 16) & 0x7F}) stopped for "
+                     f"{e & 0xFFFF} ms: node{'s' if len(new) > 1 else ''} {', '.join(str(d.node) for d in new)} FAULT "
+                     "(EMCY 0x8130)")
+
     def stats(self) -> dict:
         """Counters per bus and per drive, the injections, the time served."""
         out = {"elapsed_s": self.elapsed_s, "stopped_by": self.stop_reason,
@@ -791,6 +806,6 @@ class SimCanServer:
             out["clients"] = self._clients()
             out["drives"] = {f"{bus}:{d.node}": {"state": d.state.value, "nmt": P.HB_NAMES.get(d.nmt, d.nmt),
                                                  "syncs": d.syncs, "rpdos": d.rpdos, "position": d.position(),
-                                                 "injected": sorted(d.injected)}
+                                                 "injected": sorted(d.injected), "watch_events": d.watch_events}
                              for bus, ds in self.net.drives.items() for d in ds}
         return out

@@ -315,3 +315,43 @@ def test_a_bridge_without_sim_can_says_so_in_one_line(tmp_path):
             "teleop-bridge sim-can running on this workcell file?)")
     assert want in err, err
     assert s["final_state"] == "FAULT"
+
+
+def test_a_killed_bridge_leaves_every_sim_can_drive_faulted_and_a_finished_one_none(tmp_path):
+    """The drives watch the bridge's heartbeat (0x1016, 200 ms in the file). A bridge killed with
+    SIGKILL while its loop runs: every one of the 14 drives in sim-can's process faults (EMCY
+    0x8130), and sim-can says so per bus. A bridge whose run ends in order (--duration): none
+    does, however the run went (on this machine it may end in FAULT on a late TPDO; the drives
+    are then quick-stopped, still not faulted by the watch)."""
+    cfg, _ = _workcell(tmp_path)
+    sim = SimCan(tmp_path, cfg)
+    try:
+        rc, summary, err = _bridge_run(tmp_path, cfg, 1.0)
+        assert rc in (0, 4), err                     # 4: the run ended in FAULT (see the docstring)
+        time.sleep(0.5)                              # more than the drives' 0.2 s watch
+        run = subprocess.Popen([sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--duration", "60",
+                                "--out", str(tmp_path / "out2")], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=_env())
+        try:
+            line = ""
+            t_end = time.monotonic() + 60.0
+            while "0.5/60.0 s" not in line:          # its progress line: the loop has run 0.5 s
+                assert time.monotonic() < t_end and run.poll() is None, "the bridge did not start its loop"
+                line = run.stderr.readline()
+            run.kill()
+            run.wait(10)
+        finally:
+            if run.poll() is None:
+                run.kill()
+        sim.wait_for(lambda: sim.stderr.count("the bridge's heartbeat (node 127) stopped for 200 ms") == 4, 5.0,
+                     "a watch event on each of the four buses")
+        rc, stats = sim.close()
+    finally:
+        if sim.proc.poll() is None:
+            sim.close()
+    drives = stats["drives"]
+    assert len(drives) == 14
+    assert {d["watch_events"] for d in drives.values()} == {1}, drives     # the first run's end: none
+    assert {d["state"] for d in drives.values()} == {"FAULT"}
+    assert "bus left-b: the bridge's heartbeat (node 127) stopped for 200 ms: nodes 5, 6, 7 FAULT (EMCY 0x8130)" \
+        in sim.stderr
