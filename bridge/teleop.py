@@ -274,9 +274,14 @@ class Bridge:
         for pr in self.pairs:
             pr.impedance.zero()
             pr.master.write(self.now, MasterCommand(heartbeat=self.heartbeat))
-        for dev in self._devices():
+        # every device disabled and deactivated before any is shut down: a CAN robot's drives watch
+        # the bridge's heartbeat, which ended with the loop, and its deactivate clears that watch;
+        # one robot's shutdown (closing its buses) must not keep another's from it that long
+        devices = self._devices()
+        for dev in devices:
             dev.request_state("disable")
             dev.deactivate()
+        for dev in devices:
             dev.shutdown()
 
     # ------------------------------------------------------------------ one cycle

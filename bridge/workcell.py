@@ -1132,11 +1132,18 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
             if (a.bus, a.node) in nodes:
                 err(f"{q}.node", f"node {a.node} on bus {a.bus!r} is already {nodes[(a.bus, a.node)]}", a.node)
             nodes.setdefault((a.bus, a.node), q)
-            if a.node == wc.can.bridge_node:
+            if a.node == wc.can.bridge_node and wc.can.bridge_heartbeat_timeout_s > 0.0:
                 err(f"{q}.node", f"node {a.node} is the bridge's own heartbeat node (can.bridge_node): give the "
                     "drive another node id or set can.bridge_node to one no drive has", a.node)
             on_bus[a.bus].append((a, r.device.velocity_pdo))
     T = wc.loop.period_s
+    watch = wc.can.bridge_heartbeat_timeout_s
+    shortest = max(can402.BRIDGE_WATCH_MIN_S, can402.BRIDGE_WATCH_MIN_PERIODS * T)
+    if 0.0 < watch < shortest - 1e-12:
+        err("can.bridge_heartbeat_timeout_s", f"{watch:g} s is too short a watch on the bridge: the bridge sends its "
+            f"heartbeat every quarter of it from a loop of period {T:g} s, so a late cycle or two would fault the "
+            f"drives; give at least {shortest:g} s (20 ms and {can402.BRIDGE_WATCH_MIN_PERIODS} periods), or 0 for "
+            "none", watch)
     for j, b in enumerate(wc.can.buses):
         load = can402.bus_load(b.name, b.bitrate, T, on_bus[b.name], wc.can.bridge_heartbeat_ms)
         if load.load > can402.BUS_LOAD_LIMIT:

@@ -59,8 +59,8 @@ from sim_backends.servo import servo_step
 
 _OBJECT_SIZE = {P.CONTROLWORD: 2, P.STATUSWORD: 2, P.MODES_OF_OPERATION: 1, P.MODES_DISPLAY: 1,
                 P.POSITION_ACTUAL: 4, P.VELOCITY_ACTUAL: 4, P.TARGET_POSITION: 4, 0x6065: 4,
-                P.HEARTBEAT_PRODUCER: 2, P.HEARTBEAT_CONSUMER: 4}
-_SIGNED = {P.MODES_OF_OPERATION, P.MODES_DISPLAY, P.POSITION_ACTUAL, P.VELOCITY_ACTUAL, P.TARGET_POSITION}
+                P.HEARTBEAT_PRODUCER: 2, P.HEARTBEAT_CONSUMER: 4, P.ABORT_CONNECTION: 2, P.ERROR_BEHAVIOUR: 1}
+_SIGNED = {P.ABORT_CONNECTION, P.MODES_OF_OPERATION, P.MODES_DISPLAY, P.POSITION_ACTUAL, P.VELOCITY_ACTUAL, P.TARGET_POSITION}
 _READ_ONLY = {P.STATUSWORD, P.MODES_DISPLAY, P.POSITION_ACTUAL, P.VELOCITY_ACTUAL}
 _PDO_COMM = {P.RPDO1_COMM: P.RPDO1_BASE, P.TPDO1_COMM: P.TPDO1_BASE, P.TPDO2_COMM: P.TPDO2_BASE}
 _PDO_MAP = {P.RPDO1_MAP: P.RPDO1_COMM, P.TPDO1_MAP: P.TPDO1_COMM, P.TPDO2_MAP: P.TPDO2_COMM}
@@ -104,6 +104,8 @@ class SimDrive:
             (P.RPDO1_MAP, 0): 0, (P.TPDO1_MAP, 0): 0, (P.TPDO2_MAP, 0): 0,
             (P.MODES_OF_OPERATION, 0): 0, (P.MODES_DISPLAY, 0): 0, (P.HEARTBEAT_PRODUCER, 0): 0,
             (P.HEARTBEAT_CONSUMER, 0): 1, (P.HEARTBEAT_CONSUMER, 1): 0,
+            # as many drives leave the factory: a lost heartbeat only an EMCY, and NMT pre-operational
+            (P.ABORT_CONNECTION, 0): 0, (P.ERROR_BEHAVIOUR, 0): 1, (P.ERROR_BEHAVIOUR, 1): 0,
             (P.CONTROLWORD, 0): 0, (P.TARGET_POSITION, 0): int(position), (0x6065, 0): 0x7FFFFFFF,
         }
 
@@ -131,11 +133,31 @@ class SimDrive:
         if self.state is not P.State.FAULT:
             self.fault_bits = 0
 
+    def _lost_connection(self) -> None:
+        """A heartbeat consumer event: EMCY 0x8130, then the reaction of 0x6007 (0 none, 1 fault,
+        2 disable voltage, 3 quick stop) if the drive is energized, and the NMT change of 0x1029:1
+        (0 pre-operational, which also powers it off; 1 none; 2 stopped)."""
+        S = P.State
+        reaction = self.od[(P.ABORT_CONNECTION, 0)]
+        if reaction == 1:
+            self._fault(0, P.EMCY_HEARTBEAT, 0x11)
+        else:
+            self._emcy(P.EMCY_HEARTBEAT, 0x11)
+            if self.state in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE) and reaction in (2, 3):
+                self.state = S.SWITCH_ON_DISABLED if reaction == 2 else S.QUICK_STOP_ACTIVE
+                self.ref = self.q
+        behaviour = self.od[(P.ERROR_BEHAVIOUR, 1)]
+        if self.nmt == P.HB_OPERATIONAL and behaviour in (0, 2):
+            self._nmt(P.NMT_PRE_OP if behaviour == 0 else P.NMT_STOP)
+
+    def _emcy(self, code: int, register: int) -> None:
+        self.send(P.EMCY_BASE + self.node, code.to_bytes(2, "little") + bytes([register]) + bytes(5))
+
     def _fault(self, bits: int, code: int, register: int) -> None:
         self.state = P.State.FAULT
         self.fault_bits |= bits
         self.ref, self.qd = self.q, 0.0
-        self.send(P.EMCY_BASE + self.node, code.to_bytes(2, "little") + bytes([register]) + bytes(5))
+        self._emcy(code, register)
 
     # ------------------------------------------------------------------ frames in
     def statusword(self) -> int:
@@ -232,7 +254,7 @@ class SimDrive:
             return 0
         if (index, sub) not in self.od:
             return 0x06020000
-        if index == P.HEARTBEAT_CONSUMER and sub == 0:
+        if index in (P.HEARTBEAT_CONSUMER, P.ERROR_BEHAVIOUR) and sub == 0:
             return 0x06010002        # the number of entries is read-only
         self.od[(index, sub)] = value
         if index == P.HEARTBEAT_CONSUMER:
@@ -328,7 +350,7 @@ class SimDrive:
         if due is not None and now > due:
             self.watched_t = None
             self.watch_events += 1
-            self._fault(0, P.EMCY_HEARTBEAT, 0x11)
+            self._lost_connection()
         period = self.od[(P.HEARTBEAT_PRODUCER, 0)] * 1e-3
         if not period or "heartbeat_loss" in self.injected:
             return
@@ -785,7 +807,8 @@ class SimCanServer:
 
     def _log_watch_events(self, seen: dict, el: float) -> None:
         """One line per bus whose drives faulted on the bridge's missing heartbeat since the last look."""
-        for bus, ds in self.net.drives.items():
+        net = self.net                  # (None once closed from another thread)
+        for bus, ds in (net.drives.items() if net is not None else ()):
             new = [d for d in ds if d.watch_events != seen[id(d)]]
             if not new:
                 continue

@@ -113,7 +113,8 @@ def test_configure_maps_the_pdos_sets_csp_and_heartbeat_and_activate_enables_wit
                 continue
             for d in ds:
                 n = d.node
-                assert d.nmt == P.HB_OPERATIONAL and d.state is P.State.OPERATION_ENABLED
+                # activate stops at SWITCHED ON: no drive energized before it watches the bridge
+                assert d.nmt == P.HB_OPERATIONAL and d.state is P.State.SWITCHED_ON
                 assert d.od[(P.RPDO1_COMM, 1)] == 0x200 + n and d.od[(P.RPDO1_COMM, 2)] == 1
                 assert [d.od[(P.RPDO1_MAP, s)] for s in range(3)] == [2, 0x60400010, 0x607A0020]
                 assert d.od[(P.TPDO1_COMM, 1)] == 0x180 + n and d.od[(P.TPDO1_COMM, 2)] == 1
@@ -122,10 +123,25 @@ def test_configure_maps_the_pdos_sets_csp_and_heartbeat_and_activate_enables_wit
                 assert d.od[(P.MODES_OF_OPERATION, 0)] == 8 and d.od[(P.MODES_DISPLAY, 0)] == 8
                 assert d.od[(P.HEARTBEAT_PRODUCER, 0)] == 10       # 30 ms timeout / 3
                 assert d.od[(P.HEARTBEAT_CONSUMER, 1)] == (127 << 16) | 200   # watches the bridge, 200 ms
+                assert d.od[(P.ABORT_CONNECTION, 0)] == 1 and d.od[(P.ERROR_BEHAVIOUR, 1)] == 1
+                assert d.watched_t is None and not d.targets
+        # the loop: its first cycle carries the bridge's heartbeat, the next ones the last step
+        cmd = SlaveCommand(np.array([ax.to_si(ax.target) for ax in dev.axes]), np.zeros(7))
+        for k in range(6):
+            t = 1.0 + 0.002 * k
+            snap = dev.read(t)
+            dev.write(t, cmd)
+            net.pump(t)
+            if k == 0:
+                assert snap.state is OperatingState.DISABLED
+                assert all(d.watched_t == 1.0 and d.state is P.State.SWITCHED_ON
+                           for bus, ds in net.drives.items() if bus.startswith("left") for d in ds)
+        assert dev.read(1.02).state is OperatingState.ENABLED
+        for bus, ds in net.drives.items():
+            for d in ds if bus.startswith("left") else ():
+                assert d.state is P.State.OPERATION_ENABLED
                 # no jump: every target the drive got while enabled is where it stood
-                assert d.targets and set(d.targets) == {before[n][1]}
-        snap = dev.read(1.0)
-        assert snap.state is OperatingState.ENABLED
+                assert d.targets and set(d.targets) == {before[d.node][1]}
     finally:
         dev.shutdown()
         net.close()
@@ -268,8 +284,9 @@ def _bad_frames(rng, n):
     """Unknown COB-IDs, wrong DLCs on our COB-IDs, TPDOs with garbage data, another SYNC producer."""
     ours = [0x180 + 5, 0x280 + 5, 0x700 + 5, 0x080 + 5, 0x180 + 6, 0x180 + 7]
     # not the frames that go to the drives (NMT, their RPDOs and SDO requests): a sender of those
-    # commands the drives directly, which no driver can tell from the wire
-    to_drives = {0x000} | {base + n for base in (0x200, 0x600) for n in (5, 6, 7)}
+    # commands the drives directly, which no driver can tell from the wire; nor a heartbeat on the
+    # bridge's own node (127), which keeps the drives' watch on the bridge alive: a FAULT (its test below)
+    to_drives = {0x000, 0x77F} | {base + n for base in (0x200, 0x600) for n in (5, 6, 7)}
     unknown = [c for c in range(0x001, 0x800) if c not in {0x080, 0x185, 0x186, 0x187, 0x285, 0x286, 0x287, 0x705,
                                                           0x706, 0x707, 0x085, 0x086, 0x087} | to_drives]
     for i in range(n):
@@ -687,6 +704,7 @@ def test_the_sim_drives_watch_starts_with_the_watched_nodes_heartbeat_only():
     sent = []
     d.send = lambda cob, data: sent.append((cob, bytes(data)))
     d._write(P.HEARTBEAT_CONSUMER, 1, (0x7F << 16) | 100)
+    d._write(P.ABORT_CONNECTION, 0, 1)
     assert d._write(P.HEARTBEAT_CONSUMER, 0, 2) == 0x06010002     # the count is read-only
     d.tick(10.0)
     assert d.watch_deadline() is None                              # no heartbeat yet: not watching
@@ -702,3 +720,184 @@ def test_the_sim_drives_watch_starts_with_the_watched_nodes_heartbeat_only():
     assert sent == [(P.EMCY_BASE + 3, (0x8130).to_bytes(2, "little") + bytes([0x11]) + bytes(5))]
     d.tick(20.0)                                                   # one event per silence
     assert d.watch_events == 1 and len(sent) == 1
+
+
+def _enabled_sim_drive(abort, behaviour):
+    d = sim_can.SimDrive(3)
+    sent = []
+    d.send = lambda cob, data: sent.append((cob, bytes(data)))
+    for index, sub, value in ((P.HEARTBEAT_CONSUMER, 1, (0x7F << 16) | 100), (P.ABORT_CONNECTION, 0, abort),
+                              (P.ERROR_BEHAVIOUR, 1, behaviour), (P.MODES_OF_OPERATION, 0, 8)):
+        assert d._write(index, sub, value) == 0
+    d._nmt(P.NMT_START)
+    d.state = P.State.OPERATION_ENABLED
+    d.on_frame(P.HEARTBEAT_BASE + 0x7F, bytes([5]), 0.0)
+    sent.clear()
+    d.tick(0.2)
+    return d, sent
+
+
+@pytest.mark.parametrize("abort, state", [(0, "OPERATION ENABLED"), (1, "FAULT"), (2, "SWITCH ON DISABLED"),
+                                          (3, "QUICK STOP ACTIVE")])
+def test_the_sim_drives_reaction_to_a_lost_bridge_is_its_0x6007(abort, state):
+    """0x6007 as CiA 402 defines it (0 none, 1 fault, 2 disable voltage, 3 quick stop): as shipped
+    by many vendors (0) a lost heartbeat is only an EMCY and the drive stays energized, which is
+    why configure sets 1."""
+    d, sent = _enabled_sim_drive(abort, 1)
+    assert d.state.value == state and d.nmt == P.HB_OPERATIONAL
+    assert (P.EMCY_BASE + 3, (0x8130).to_bytes(2, "little") + bytes([0x11, 0, 0, 0, 0, 0])) in sent
+
+
+@pytest.mark.parametrize("behaviour, nmt", [(0, P.HB_PRE_OP), (1, P.HB_OPERATIONAL), (2, P.HB_STOPPED)])
+def test_the_sim_drives_nmt_change_on_a_lost_bridge_is_its_0x1029(behaviour, nmt):
+    d, _ = _enabled_sim_drive(1, behaviour)
+    assert d.nmt == nmt and d.state is P.State.FAULT
+
+
+def test_a_drive_left_at_the_factory_reaction_would_stay_energized_so_configure_sets_it(rig):
+    """The sim's drives start as many leave the factory (0x6007 = 0, 0x1029:1 = 0); configure
+    sets 0x6007 = 1 and 0x1029:1 = 1 on every one, so a lost bridge is a FAULT and the drive
+    stays NMT operational (an enable recovers without a restart)."""
+    drives = rig.net.all_drives()
+    assert {(d.od[(P.ABORT_CONNECTION, 0)], d.od[(P.ERROR_BEHAVIOUR, 1)]) for d in drives} == {(0, 0)}
+    with rig.net.serving():
+        assert rig.b.startup(), [e.message for e in rig.b.events]
+    assert {(d.od[(P.ABORT_CONNECTION, 0)], d.od[(P.ERROR_BEHAVIOUR, 1)]) for d in drives} == {(1, 1)}
+
+
+def test_a_heartbeat_on_the_bridges_node_from_another_device_is_a_fault(rig):
+    _following(rig)
+    other = can.Bus(interface="virtual", channel=rig.wc.can.buses[0].channel)
+    try:
+        other.send(can.Message(arbitration_id=0x77F, data=[5], is_extended_id=False))
+        rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    finally:
+        other.shutdown()
+    faults = [e.message for e in rig.b.events if e.level is Level.FAULT]
+    assert len(faults) == 1 and "bus left-a: another device sends heartbeats as node 127, the bridge's own"         in faults[0], faults
+
+
+def test_while_disabled_or_faulted_the_heartbeat_goes_on(rig):
+    """The heartbeat says the bridge's loop runs, whatever its state: 0.6 s DISABLED, then 0.6 s
+    in FAULT, and no drive faults on the watch; an enable then follows again."""
+    _following(rig)
+    rig.b.disable()
+    rig.cycle(300)
+    drives = rig.net.all_drives()
+    assert not any(d.watch_events for d in drives) and rig.b.state is TeleopState.DISABLED
+    rig.b.enable()
+    rig.until(lambda: rig.b.state is TeleopState.FOLLOWING, 3000, "FOLLOWING")
+    rig.net.drive("left-b", 5).inject("emcy", 0x2310, 0x03)
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    rig.cycle(300)
+    assert not any(d.watch_events for d in drives)
+    rig.net.drive("left-b", 5).clear()
+    rig.b.enable()
+    rig.until(lambda: rig.b.state in (TeleopState.ALIGNING, TeleopState.FOLLOWING), 2000, "re-enabled")
+
+
+def test_a_second_run_of_the_same_devices_energizes_nothing_before_its_loop(rig):
+    """deactivate, then configure and activate the same devices again (a restart in one process):
+    the second set-up sends no heartbeat (the watch would start and then lapse before the loop)
+    and leaves the drives at SWITCHED ON until the new loop's first heartbeat."""
+    _following(rig)
+    devs = rig.system.slaves
+    with rig.net.serving():
+        for dev in devs:
+            assert dev.deactivate().ok, dev.status.message
+        sent = [dev.heartbeats_sent for dev in devs]
+        for dev in devs:
+            assert dev.configure().ok and dev.activate().ok, dev.status.message
+        assert [dev.heartbeats_sent for dev in devs] == sent
+    drives = rig.net.all_drives()
+    assert {d.state for d in drives} == {P.State.SWITCHED_ON}
+    assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in drives} == {(127 << 16) | 200}
+
+
+def test_deactivate_leaves_the_watch_on_a_drive_it_could_not_de_energize(rig):
+    """The final Shutdown cycle fails on bus left-a (ENOBUFS): its drives are still OPERATION
+    ENABLED and left-b's got the quick-stop of that failure (QUICK STOP ACTIVE, energized), so
+    all of the left arm's keep their watch (and fault 200 ms later); the right arm's drives,
+    de-energized, have it cleared. Said in a notice."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    link = dev.links["left-a"]
+
+    def fail(msg, timeout=None):
+        raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
+    link.bus.send = fail
+    with rig.net.serving():
+        for d in rig.system.slaves:
+            d.deactivate()
+    del link.bus.send
+    for bus, ds in rig.net.drives.items():
+        for dd in ds:
+            watched = dd.od[(P.HEARTBEAT_CONSUMER, 1)]
+            if bus.startswith("left"):
+                want = P.State.OPERATION_ENABLED if bus == "left-a" else P.State.QUICK_STOP_ACTIVE
+                assert dd.state is want and watched == (127 << 16) | 200, (bus, dd.node, dd.state)
+            else:
+                assert dd.state is P.State.READY_TO_SWITCH_ON and watched == 0, (bus, dd.node, dd.state)
+    notes = dev.take_notices()
+    assert any("still watching the bridge's heartbeat, so faulting when it stops: node 1 on bus left-a" in n
+               for n in notes), notes
+    t = 1.0 + rig.k * rig.dt
+    for d in rig.net.drives["left-a"]:
+        d.on_frame(0x77F, bytes([5]), t)      # (serving() reset the drives' clocks) a last heartbeat
+    rig.net.pump(t + 0.201)
+    assert {d.state for d in rig.net.drives["left-a"]} == {P.State.FAULT}
+
+
+def test_an_orderly_bridge_shutdown_clears_every_watch_before_any_bus_closes():
+    """Bridge.shutdown deactivates every device (Shutdown, the watch cleared) before it shuts any
+    down: a robot whose buses take 0.25 s to close (a remote bus's close waits up to 1 s) keeps no
+    other robot's drives watching a heartbeat that ended with the loop (review hR2, finding 5).
+    On the real clock, the drives served by threads."""
+    import threading
+
+    rig = Rig()
+    stop = threading.Event()
+    th = threading.Thread(target=rig.net.run_forever, args=(stop,), daemon=True)
+    th.start()
+    try:
+        assert rig.b.startup(), [e.message for e in rig.b.events]
+        rig.b.enable()
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 0.4:
+            rig.b.step(k, time.monotonic())
+            k += 1
+            time.sleep(0.002)
+        drives = rig.net.all_drives()
+        assert any(d.watched_t is not None for d in drives)          # watching the loop's heartbeat
+        first = rig.system.slaves[0]
+        slow_close = first.shutdown
+
+        def slow():
+            time.sleep(0.25)
+            return slow_close()
+        first.shutdown = slow
+        rig.b.shutdown()
+        time.sleep(0.3)
+        assert not any(d.watch_events for d in drives), [(d.node, d.watch_events) for d in drives]
+        assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in drives} == {0}
+    finally:
+        stop.set()
+        th.join(2.0)
+        rig.net.close()
+
+
+def test_an_orderly_stop_after_a_fault_powers_the_quick_stopped_drives_off_and_clears_their_watch(rig):
+    """After a FAULT every drive of the robot is in QUICK STOP ACTIVE (energized, holding);
+    Shutdown (0x06) does not leave that state in CiA 402, disable voltage (0x00) does: deactivate
+    sends it there, so the drives end SWITCH ON DISABLED and their watch is cleared."""
+    _following(rig)
+    rig.net.drive("left-b", 5).inject("emcy", 0x2310, 0x03)
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    rig.cycle(5)
+    left = [d for bus, ds in rig.net.drives.items() if bus.startswith("left") for d in ds if d.node != 5]
+    assert {d.state for d in left} == {P.State.QUICK_STOP_ACTIVE}
+    with rig.net.serving():
+        rig.system.slaves[0].deactivate()       # (its status stays the FAULT's)
+    assert {d.state for d in left} == {P.State.SWITCH_ON_DISABLED}
+    assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in left} == {0}

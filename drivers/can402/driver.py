@@ -7,9 +7,10 @@ RPDO1 = controlword 0x6040 + target position 0x607A, TPDO1 = statusword 0x6041 +
 0x6064 and (``velocity_pdo``) TPDO2 = velocity actual 0x606C, both sent on every SYNC, sets
 0x6060 = 8 and checks 0x6061, sets the heartbeat producer 0x1017 and the drive's watch on the
 bridge (heartbeat consumer 0x1016:1: node ``can.bridge_node``, ``can.bridge_heartbeat_timeout_s``),
-and starts the node (NMT operational, confirmed by its heartbeat). ``activate`` reads each position, sets the target to it
-and walks the 402 state machine to OPERATION ENABLED with PDOs (no jump: the target is the actual
-position at every step). The SDOs are expedited, written here on python-can: the ``canopen``
+and starts the node (NMT operational, confirmed by its heartbeat). ``activate`` sets the drive's watch on the bridge, reads
+each position, sets the target to it and walks the 402 state machine with PDOs (no jump: the target
+is the actual position at every step) to SWITCHED ON when the drives watch the bridge (the loop's
+first heartbeat then lets the walk take its last step, 0x0F) or to OPERATION ENABLED when not. The SDOs are expedited, written here on python-can: the ``canopen``
 library is not used (its 402 state changes block for up to a second, and the driver needs only a
 dozen standard objects, so no EDS file is read).
 
@@ -57,6 +58,9 @@ from . import protocol as P
 from .settings import Can402Axis, Can402Settings, CanBus, CanSection
 
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
+# the 402 states in which a drive's power stage is off (its watch on the bridge may be cleared)
+_DEENERGIZED = (P.State.SWITCH_ON_DISABLED, P.State.READY_TO_SWITCH_ON, P.State.SWITCHED_ON,
+                P.State.NOT_READY_TO_SWITCH_ON, P.State.FAULT)
 PLAUSIBLE_SLACK_S = 0.005       # added to the time since the last sample in the speed plausibility bound
 REMOTE_OPEN_TIMEOUT_S = 10.0    # a remote bus's connect, websocket upgrade and bus request
 # A remote bus's socket operations, once open: a peer that stops reading (hung, stopped, a
@@ -306,6 +310,9 @@ class Can402Slave(SlaveDevice):
             self._handlers[(b, P.TPDO2_BASE + n)] = (self._tpdo2, ax)
             self._handlers[(b, P.HEARTBEAT_BASE + n)] = (self._heartbeat, ax)
             self._handlers[(b, P.EMCY_BASE + n)] = (self._emcy, ax)
+        if can.bridge_consumer_ms > 0:
+            for link in self.links.values():
+                self._handlers[(link.name, P.HEARTBEAT_BASE + can.bridge_node)] = (self._foreign_heartbeat, link)
         self.bad: collections.Counter = collections.Counter()     # (bus, reason) -> frames
         self._notices: list[str] = []
         self._fault: str | None = None
@@ -330,11 +337,15 @@ class Can402Slave(SlaveDevice):
         self._hb_cob = P.HEARTBEAT_BASE + can.bridge_node
         self._hb_period = can.bridge_heartbeat_ms * 1e-3
         self._hb_next: float | None = None    # when the next one is due (None: at the next cycle)
+        self._watched = can.bridge_consumer_ms > 0
+        self._watch_armed = False             # a heartbeat went out on every bus since the last activate
+        self._failed_links: set[str] = set()  # the buses whose last cycle's send failed
         self.heartbeats_sent = 0
 
     # ------------------------------------------------------------------ set-up (blocking)
     def on_configure(self) -> None:
         """Open the buses; per axis: NMT pre-operational, PDO mapping, CSP mode, heartbeat, NMT start."""
+        self._new_run()
         for link in self.links.values():
             link.open()
         t = self.can.sdo_timeout_s
@@ -368,8 +379,13 @@ class Can402Slave(SlaveDevice):
                 ]
             steps += [(P.MODES_OF_OPERATION, 0, P.MODE_CSP, 1, "mode of operation 0x6060 = 8 (CSP)"),
                       (P.HEARTBEAT_PRODUCER, 0, ax.spec.heartbeat_ms, 2,
-                       f"heartbeat producer 0x1017 = {ax.spec.heartbeat_ms} ms"),
-                      self._consumer_step(self.can.bridge_consumer_ms)]
+                       f"heartbeat producer 0x1017 = {ax.spec.heartbeat_ms} ms")]
+            if self._watched:
+                # what the drive does when the bridge's heartbeat stops: a fault (power stage off),
+                # staying NMT operational (so that an enable recovers, without a restart)
+                steps += [(P.ABORT_CONNECTION, 0, P.ABORT_FAULT, 2, "abort connection option 0x6007 = 1 (fault)"),
+                          (P.ERROR_BEHAVIOUR, 1, P.ERROR_BEHAVIOUR_KEEP, 1,
+                           "communication error behaviour 0x1029:1 = 1 (NMT state unchanged)")]
             for index, sub, value, size, what in steps:
                 self._sdo_write(ax, index, sub, value, size, what, t)
             mode = self._sdo_read(ax, P.MODES_DISPLAY, 0, "mode display 0x6061", t)
@@ -398,12 +414,15 @@ class Can402Slave(SlaveDevice):
     def on_activate(self) -> None:
         """Target = actual position on every axis, then the 402 walk to OPERATION ENABLED by PDOs."""
         for ax in self.axes:
+            # the drive's watch on the bridge, set here (not only in configure: a deactivate clears it)
+            self._sdo_write(ax, *self._consumer_step(self.can.bridge_consumer_ms), self.can.sdo_timeout_s)
             pos = self._sdo_read(ax, P.POSITION_ACTUAL, 0, "position actual 0x6064", self.can.sdo_timeout_s)
             ax.position = ax.target = pos - (1 << 32) if pos >= 1 << 31 else pos
         self._fault = None
         self.status = DeviceStatus()
         self._begin_walk()
         t_end = time.monotonic() + self.can.state_timeout_s
+        goal = "SWITCHED ON" if self._watched else "OPERATION ENABLED"
         while True:
             now = time.monotonic()
             self._poll(now)
@@ -411,19 +430,31 @@ class Can402Slave(SlaveDevice):
             if self._fault is not None:
                 raise CanSetupError(f"while enabling: {self._fault}")
             self._walk_step()
-            if not self._walking:
+            if not self._walking or (self._watched and self._waiting_for_watch()):
                 break
             if now > t_end:
-                raise CanSetupError("402 state walk to OPERATION ENABLED timed out after "
-                                    f"{self.can.state_timeout_s:g} s: " + self._walk_report())
+                raise CanSetupError(f"402 state walk to {goal} timed out after {self.can.state_timeout_s:g} s: "
+                                    + self._walk_report())
             self._send_cycle(now)
             time.sleep(SETUP_CYCLE_S)
         self._loop_started = False
 
+    def _new_run(self) -> None:
+        """Before a configure or an activate: no loop yet, no heartbeat sent, the watch not armed."""
+        self._loop_started = self._watch_armed = False
+        self._hb_next = None
+        self._failed_links = set()
+
+    def _waiting_for_watch(self) -> bool:
+        """Every axis at SWITCHED ON (or beyond), held there until the drives watch the bridge."""
+        return all(ax.state in (P.State.SWITCHED_ON, P.State.OPERATION_ENABLED) for ax in self.axes)
+
     def _walk_report(self) -> str:
+        goal = (P.State.SWITCHED_ON, P.State.OPERATION_ENABLED) if self._watched and not self._watch_armed else \
+            (P.State.OPERATION_ENABLED,)
         return ", ".join(f"{ax.label} in {ax.state.value if ax.state else 'no statusword'} "
                          f"(controlword 0x{ax.controlword:04X} sent)"
-                         for ax in self.axes if ax.state is not P.State.OPERATION_ENABLED)
+                         for ax in self.axes if ax.state not in goal)
 
     def _nmt(self, ax: _Axis, command: int) -> None:
         try:
@@ -552,6 +583,13 @@ class Can402Slave(SlaveDevice):
             return self._bad(ax.link, "garbage TPDO (implausible velocity)", P.TPDO2_BASE + ax.node)
         ax.velocity = v
 
+    def _foreign_heartbeat(self, link: _Link, data: bytes, now: float) -> None:
+        # the bridge never receives its own frames: this is another device on the bridge's node
+        self._bad(link, "a heartbeat on the bridge's node", self._hb_cob)
+        self._trip(f"bus {link.name}: another device sends heartbeats as node {self.can.bridge_node}, the "
+                   "bridge's own (can.bridge_node): the drives' watch on the bridge cannot be trusted; find it "
+                   "or give the bridge another node")
+
     def _heartbeat(self, ax: _Axis, data: bytes, now: float) -> None:
         if len(data) != 1:
             return self._bad(ax.link, "wrong DLC", P.HEARTBEAT_BASE + ax.node)
@@ -586,9 +624,12 @@ class Can402Slave(SlaveDevice):
         self._walking, self._running, self._reset_edge = True, False, False
 
     def _walk_step(self) -> None:
-        """One step of every axis towards OPERATION ENABLED, target = actual (no jump)."""
+        """One step of every axis towards OPERATION ENABLED, target = actual (no jump). While the
+        drives do not watch the bridge yet (no heartbeat has gone out on every bus: the set-up, and
+        the first cycle of the loop), an axis stops at SWITCHED ON: no drive is energized unwatched."""
         done = True
         self._reset_edge = not self._reset_edge
+        hold = self._watched and not self._watch_armed
         for ax in self.axes:
             ax.target = ax.position
             if ax.state is P.State.OPERATION_ENABLED:
@@ -597,6 +638,8 @@ class Can402Slave(SlaveDevice):
             done = False
             if ax.state is not None:
                 cw = P.next_controlword(ax.state, self._reset_edge)
+                if cw == P.CW_ENABLE_OPERATION and hold:
+                    cw = P.CW_SWITCH_ON
                 if cw is not None:
                     ax.controlword = cw
         if done:
@@ -630,10 +673,12 @@ class Can402Slave(SlaveDevice):
         theirs this cycle: a lost bus never keeps the drives on the arm's other bus from the
         quick-stop (review F1). RuntimeError (the fault) after every bus had its turn."""
         failed = None
-        # the bridge's heartbeat, from the loop only (the drives' watch starts with the first one)
+        # The bridge's heartbeat, from the loop only (the drives' watch starts with the first one),
+        # after the bus's SYNC: a bus whose RPDOs or SYNC did not go out gets no heartbeat either.
         beat = self._loop_started and self._hb_period > 0.0 and (self._hb_next is None or now >= self._hb_next - 1e-6)
         if beat:
             self._hb_next = now + self._hb_period
+        self._failed_links.clear()
         for link, axes in self._link_axes:
             at = None                  # the axis being sent; "sync", "flush" after them (for the message)
             try:
@@ -641,17 +686,19 @@ class Can402Slave(SlaveDevice):
                 for at in axes:
                     link.send(P.RPDO1_BASE + at.node, P.encode_rpdo(at.controlword, at.target))
                     self.rpdos_sent += 1
-                if beat:
-                    at = "heartbeat"
-                    link.send(self._hb_cob, bytes([P.HB_OPERATIONAL]))
-                    self.heartbeats_sent += 1
                 at = "sync"
                 link.send(P.SYNC_ID, b"")
                 self.syncs_sent += 1
+                if beat:
+                    at = "heartbeat"
+                    link.send(self._hb_cob, bytes([P.HB_OPERATIONAL]))
                 at = "flush"
                 link.flush()
+                if beat:
+                    self.heartbeats_sent += 1
             except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue), a lost link
                 link.discard()         # nothing of this bus stays held for a later write
+                self._failed_links.add(link.name)
                 what = (f"bus {link.name}" if at is None else f"SYNC on bus {link.name}" if at == "sync" else
                         f"RPDOs and SYNC on bus {link.name}" if at == "flush" else
                         f"the bridge's heartbeat on bus {link.name}" if at == "heartbeat" else f"RPDO1 to {at.label}")
@@ -659,6 +706,8 @@ class Can402Slave(SlaveDevice):
                 failed = failed or self._fault
         if failed is not None:
             raise RuntimeError(self._fault)
+        if beat:
+            self._watch_armed = True   # every bus had its heartbeat: the walk may energize the drives
         self._syncs += 1
         self._sync_t = now
 
@@ -764,7 +813,9 @@ class Can402Slave(SlaveDevice):
     def on_deactivate(self) -> None:
         """Shutdown (0x06) to every drive: power stage off, the brakes hold."""
         for ax in self.axes:
-            ax.controlword, ax.target = P.CW_SHUTDOWN, ax.position
+            # Shutdown (0x06) leaves OPERATION ENABLED; from QUICK STOP ACTIVE only disable voltage does
+            ax.controlword = P.CW_DISABLE_VOLTAGE if ax.state is P.State.QUICK_STOP_ACTIVE else P.CW_SHUTDOWN
+            ax.target = ax.position
         self._running = self._walking = False
         if all(link.bus is not None for link in self.links.values()):
             try:
@@ -775,20 +826,31 @@ class Can402Slave(SlaveDevice):
 
     def _unwatch(self) -> None:
         """An orderly stop: the drives stop watching the bridge's heartbeat, which ends now (else
-        each would fault a moment after a clean shutdown). Best effort: a bus that is lost, or an
-        axis that does not answer, ends it (their drives then fault on the missing heartbeat,
-        which is safe); the last failure is a notice."""
-        if not self._loop_started or self.can.bridge_consumer_ms <= 0:
+        each would fault a moment after a clean shutdown), but only a drive that its statusword
+        (read by SDO) shows de-energized: one whose last cycle did not go out (a failed bus), that
+        did not answer, or that is still OPERATION ENABLED or in QUICK STOP ACTIVE keeps the watch
+        and faults when the heartbeat stops, which is safe. Said in a notice."""
+        self._loop_started = False
+        if not self._watched or not self._watch_armed:
             return
+        self._watch_armed = False
         index, sub, value, size, what = self._consumer_step(0)
+        kept, timeout = [], min(self.can.sdo_timeout_s, 0.1)
         for ax in self.axes:
-            if ax.link.bus is None or ax.link.lost is not None:
+            if ax.link.bus is None or ax.link.lost is not None or ax.link.name in self._failed_links:
+                kept.append(f"{ax.label} (its bus's last cycle failed)")
                 continue
             try:
-                self._sdo_write(ax, index, sub, value, size, what, min(self.can.sdo_timeout_s, 0.1))
+                sw = self._sdo_read(ax, P.STATUSWORD, 0, "statusword 0x6041", timeout)
+                st = P.state_of(sw)
+                if st not in _DEENERGIZED:
+                    kept.append(f"{ax.label} ({st.value if st else f'statusword 0x{sw:04X}'})")
+                    continue
+                self._sdo_write(ax, index, sub, value, size, what, timeout)
             except CanSetupError as exc:
-                self._notices.append(f"{exc}; the drives left will fault when the bridge's heartbeat stops")
-                return
+                kept.append(f"{ax.label} ({exc})")
+        if kept:
+            self._notices.append("still watching the bridge's heartbeat, so faulting when it stops: " + "; ".join(kept))
 
     def on_shutdown(self) -> None:
         for link in self.links.values():

@@ -29,6 +29,10 @@ MODES_OF_OPERATION, MODES_DISPLAY = 0x6060, 0x6061
 POSITION_ACTUAL, VELOCITY_ACTUAL, TARGET_POSITION = 0x6064, 0x606C, 0x607A
 HEARTBEAT_PRODUCER = 0x1017
 HEARTBEAT_CONSUMER = 0x1016      # sub 1: node id << 16 | consumer time (ms); 0 = not watched
+ERROR_BEHAVIOUR = 0x1029         # sub 1: on a communication error, 0 pre-operational, 1 no change, 2 stopped
+ERROR_BEHAVIOUR_KEEP = 1
+ABORT_CONNECTION = 0x6007        # CiA 402 reaction to a lost connection: 0 none, 1 fault, 2 disable voltage, 3 quick stop
+ABORT_FAULT = 1
 RPDO1_COMM, RPDO1_MAP = 0x1400, 0x1600
 TPDO1_COMM, TPDO2_COMM, TPDO1_MAP, TPDO2_MAP = 0x1800, 0x1801, 0x1A00, 0x1A01
 MODE_CSP = 8

@@ -29,6 +29,8 @@ HEARTBEAT_PRODUCER_DIVISOR = 3      # the drive's heartbeat period: the consumer
 # The bridge's heartbeat period: the drives' consumer time / 4 (whole ms). A quarter, not a third:
 # the bridge's producer is a loop on a general-purpose OS (jitter, pauses), not drive firmware.
 BRIDGE_HEARTBEAT_DIVISOR = 4
+# the shortest watch: 20 ms, and at least this many loop periods (a late cycle or two must not trip it)
+BRIDGE_WATCH_MIN_S, BRIDGE_WATCH_MIN_PERIODS = 0.02, 10
 CAN402_PERIOD_RANGE_S = (2.5e-4, 0.005)   # the bridge periods the driver serves (the VFI bound of the sims)
 BITRATES = (125_000, 250_000, 500_000, 800_000, 1_000_000)
 RPDO_BYTES = 6                      # controlword (2) + target position (4)
@@ -115,7 +117,7 @@ class CanSection(Strict):
     @property
     def bridge_consumer_ms(self) -> int:
         """The drives' consumer time for the bridge's heartbeat (0x1016:1, ms); 0: not watched."""
-        return int(round(self.bridge_heartbeat_timeout_s * 1000.0))
+        return int(self.bridge_heartbeat_timeout_s * 1000.0 + 0.5)
 
 
 class Can402Axis(Strict):
