@@ -27,9 +27,6 @@ class JawFollower:
         self.setpoint = math.nan
         self._t = math.nan
 
-    def reset(self) -> None:
-        self.setpoint = math.nan
-
     def step(self, gripper: float, measured: float, now: float) -> float | None:
         if not math.isfinite(gripper):
             self.setpoint = math.nan

@@ -79,3 +79,25 @@ def test_random_sequences_never_exceed_the_rate_or_the_range_once_inside():
 def test_bad_settings_are_refused(args):
     with pytest.raises(ValueError):
         JawFollower(*args)
+
+
+@pytest.mark.parametrize("max_dt", [0.0, -0.01, NAN])
+def test_a_bad_max_dt_is_refused_naming_it(max_dt):
+    with pytest.raises(ValueError, match=r"max_dt: expected > 0, got"):
+        JawFollower(0.0, 1.0, 1.0, max_dt)
+
+
+@pytest.mark.parametrize("lo, hi, start, gripper", [
+    (-1.0, 0.6407893801613523, -0.9574787852169906, 5.0),      # s + (hi - s) is 2 ulp above hi
+    (-1.6600752061328554, 2.0, 0.8132367571723567, -5.0),      # s - (s - lo) is 2 ulp below lo
+])
+def test_a_step_that_just_reaches_the_edge_of_the_range_is_exactly_the_edge(lo, hi, start, gripper):
+    """When the step is exactly the distance left, the setpoint is the target itself, never the
+    sum (which rounds past the edge of the range for these numbers): the jaw is never commanded
+    outside its range, not even by an ulp."""
+    edge = hi if gripper > hi else lo
+    j = JawFollower(lo, hi, 1.0, max_dt=5.0)
+    assert j.step(gripper, start, 0.0) == start
+    dt = abs(edge - start)                     # rate 1: the limit is exactly the distance left
+    assert j.step(gripper, start, dt) == edge
+    assert lo <= j.setpoint <= hi

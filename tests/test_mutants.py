@@ -303,6 +303,18 @@ def test_a_converged_fallback_is_used_and_timed(monkeypatch):
     assert _whole_half_seconds_us(res.step_time_us) and res.step_time_us > res.solve_time_us
 
 
+def test_in_the_daqp_streak_the_solve_time_is_daqps_alone(monkeypatch):
+    """After a fallback the next cycles go to DAQP directly (OSQP not run): the step's solve time
+    is DAQP's own, nothing added for the OSQP solve that did not happen."""
+    x = np.full(14, 1e-4)
+    qp, sc = _stalling_qp(monkeypatch, lambda *a, **k: (x.copy(), 0.0, 1, {}))
+    t, r = sc.home_targets()
+    assert qp.step(sc.q0, t, r).solver == "daqp"              # the fallback: a streak starts
+    res = qp.step(sc.q0, t, r)
+    assert res.ok and res.solver == "daqp" and res.iterations == 0
+    assert res.solve_time_us == 5e5                           # one tick of the fake clock: DAQP's
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_a_non_finite_solution_is_non_finite_output_and_resets_the_warm_start(monkeypatch, bad):
     """OSQP 'solved' with a NaN or infinite entry in x: status non_finite_output (not a
