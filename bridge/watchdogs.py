@@ -26,6 +26,9 @@ from .events import Code
 # A master quaternion whose squared norm is outside this window is garbage, not a rounding error
 # (drivers normalise; a zero or wildly scaled quaternion is a broken device or decoder).
 QUAT_NORM2_MIN, QUAT_NORM2_MAX = 0.25, 4.0
+# A master position (m, each axis) beyond this is garbage, not a pose: haptic devices and the dVRK's
+# MTMs report well under 1 m, and a huge finite value (1e300) would otherwise overflow the mapping
+MASTER_POSITION_MAX_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -61,14 +64,22 @@ def quat_ok(q: np.ndarray) -> bool:
     return QUAT_NORM2_MIN < n2 < QUAT_NORM2_MAX
 
 
+_POSE_PROBLEM = f"non-finite master pose (or a position beyond {MASTER_POSITION_MAX_M:g} m) or invalid quaternion"
+
+
 def _position_shape(snap: MasterSnapshot) -> str:
     return f"master position of shape {snap.position.shape}, expected (3,)"
 
 
 def master_pose_ok(snap: MasterSnapshot | None) -> bool:
-    """A master sample with a finite position (3,) and a usable quaternion (``quat_ok``)."""
-    return snap is not None and snap.position.shape == (3,) and finite(snap.position) \
-        and quat_ok(snap.orientation)
+    """A master sample with a finite position (3,), each axis within ``MASTER_POSITION_MAX_M``,
+    and a usable quaternion (``quat_ok``)."""
+    if snap is None or snap.position.shape != (3,):
+        return False
+    x, y, z = snap.position.tolist()
+    m = MASTER_POSITION_MAX_M
+    # (a NaN fails every comparison, an inf the bound)
+    return -m <= x <= m and -m <= y <= m and -m <= z <= m and quat_ok(snap.orientation)
 
 
 def fresh(stamp: float, now: float, timeout_s: float, period_s: float, arrival: float | None = None) -> bool:
@@ -160,7 +171,7 @@ def master_fault(name: str, snap: MasterSnapshot | None, detail: str = "",
     if pose_ok is None:
         pose_ok = master_pose_ok(snap)
     if snap.stamp > 0.0 and not pose_ok:
-        return Fault(name, Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion"
+        return Fault(name, Code.MASTER_NON_FINITE, _POSE_PROBLEM
                      if snap.position.shape == (3,) else _position_shape(snap))
     if snap.state is OperatingState.FAULT:
         return Fault(name, Code.MASTER_FAULT, f"master reports FAULT ({detail})")
@@ -175,7 +186,7 @@ def master_unusable(snap: MasterSnapshot | None, now: float, lim: Limits,
     if why is not None:
         return why
     if not (master_pose_ok(snap) if pose_ok is None else pose_ok):
-        return "non-finite pose or invalid quaternion" if snap.position.shape == (3,) else _position_shape(snap)
+        return _POSE_PROBLEM if snap.position.shape == (3,) else _position_shape(snap)
     return None
 
 

@@ -38,7 +38,7 @@ def _slave_speeds(b, robot):
     return np.abs(np.diff(q, axis=0)).max(axis=1) / DT
 
 
-@pytest.mark.parametrize("step_m", [1.0, 1e8, 0.02])
+@pytest.mark.parametrize("step_m", [1.0, 9.0, 0.02])   # (beyond 10 m a position is no pose: a fault)
 def test_a_master_jump_holds_the_pair_and_follows_again_through_aligning(step_m):
     """Finding 1: a step of the master while FOLLOWING is not followed: the pair holds (ALIGNING)
     with a master_jump event, the slave target does not move, and following resumes (references
@@ -519,7 +519,7 @@ def test_a_device_fault_while_following_is_one_fault_event_naming_the_device(cas
         assert (e.code, e.message) == (Code.MASTER_FAULT, f"master reports FAULT ({dev.status.message})")
         assert "injected fault" in dev.status.message
     else:
-        assert (e.code, e.message) == (Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion")
+        assert (e.code, e.message) == (Code.MASTER_NON_FINITE, "non-finite master pose (or a position beyond 10 m) or invalid quaternion")
     assert b.state is TeleopState.FAULT and b.fault_reason == f"{dev.name}: {e.message}"
 
 
@@ -642,3 +642,23 @@ def test_a_master_sample_the_cycle_record_cannot_take_is_a_fault_not_an_exceptio
     runner.run(1.5)                      # must not raise
     assert b.state is TeleopState.FAULT
     assert not np.any(masters[0].applied_force)
+
+
+@pytest.mark.parametrize("big", [1e300, 1e8, -11.0])
+def test_a_master_position_beyond_10_m_is_a_fault_naming_it_not_an_exception(big):
+    """A finite but absurd master position while following (1e300 used to overflow the mapping:
+    an OverflowError in the cycle): one fault with the non-finite master's code and a message that
+    says what was wrong; every slave holds."""
+    b, runner, slaves, masters = _quick_bridge()
+    st = _Stepper(b, runner)
+    st.until(lambda: _following(b), 3000)
+
+    def bad(snap, now):
+        snap.position = snap.position + np.array([0.0, big, 0.0])
+        return snap
+    _wrap_master(masters[0], bad)
+    st.step(5)
+    faults = [e for e in b.events if e.level is Level.FAULT]
+    assert b.state is TeleopState.FAULT and len(faults) == 1, [e.message for e in b.events[-4:]]
+    assert faults[0].code is Code.MASTER_NON_FINITE and "beyond 10 m" in faults[0].message
+    assert not any(e.code is Code.EXCEPTION for e in b.events)

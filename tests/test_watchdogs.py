@@ -195,13 +195,13 @@ def test_master_rules_word_for_word():
     """A master with a valid stamp (also one below 1 s) and a NaN pose is a fault; a master that
     reports FAULT quotes its detail; a finite pose with an invalid quaternion is unusable."""
     f = WD.master_fault("MTMR", master(stamp=0.5, position=np.array([np.nan, 0.0, 0.0])))
-    assert (f.source, f.code, f.message) == ("MTMR", Code.MASTER_NON_FINITE, "non-finite master pose or invalid quaternion")
+    assert (f.source, f.code, f.message) == ("MTMR", Code.MASTER_NON_FINITE, "non-finite master pose (or a position beyond 10 m) or invalid quaternion")
     assert WD.master_fault("MTMR", master(state=OperatingState.FAULT)).message == "master reports FAULT ()"
     assert WD.master_fault("MTMR", master(state=OperatingState.FAULT), "MTMR: cable").message == \
         "master reports FAULT (MTMR: cable)"
-    assert WD.master_unusable(master(orientation=np.zeros(4)), NOW, LIM) == "non-finite pose or invalid quaternion"
+    assert WD.master_unusable(master(orientation=np.zeros(4)), NOW, LIM) == "non-finite master pose (or a position beyond 10 m) or invalid quaternion"
     assert WD.master_unusable(master(position=np.array([0.0, np.inf, 0.0])), NOW, LIM) == \
-        "non-finite pose or invalid quaternion"
+        "non-finite master pose (or a position beyond 10 m) or invalid quaternion"
 
 
 def test_master_jump_is_speed_between_samples():
@@ -225,3 +225,19 @@ def test_master_jump_is_speed_between_samples():
         assert WD.master_jump(p, NOW - 0.01, master(position=p + d), LJ) == \
             "master moved 30.0 mm in 10.0 ms (3.00 m/s, limit 2 m/s)"
     assert WD.master_jump(p.tolist(), NOW - 0.01, master(position=p + [0.009, 0.012, 0.0]), LJ) is None
+
+
+@pytest.mark.parametrize("x, ok", [(1e300, False), (-1e300, False), (1e20, False), (10.000001, False),
+                                   (-10.000001, False), (10.0, True), (-10.0, True), (0.5, True)])
+def test_a_master_position_beyond_10_m_on_any_axis_is_no_pose(x, ok):
+    """A huge finite master position (1e300 overflowed the mapping: an OverflowError in the cycle)
+    is garbage like a NaN: not a usable pose, and a fault with the non-finite master's code."""
+    for axis in range(3):
+        p = np.zeros(3)
+        p[axis] = x
+        snap = master(stamp=0.5, position=p)
+        assert WD.master_pose_ok(snap) is ok
+        f = WD.master_fault("MTMR", snap)
+        assert (f is None) is ok
+        if not ok:
+            assert f.code is Code.MASTER_NON_FINITE and "beyond 10 m" in f.message
