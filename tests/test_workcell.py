@@ -580,3 +580,23 @@ def test_real_hardware_is_refused_on_the_simulated_clock(tmp_path, capsys, name,
     assert "realtime: driver " in err and "set realtime = true (or run --realtime)" in err
     assert err.count("set realtime = true") == 1          # one line for the file, not one per device
     assert W.load(path, {"realtime": True}).realtime      # the flag's override makes it valid
+
+
+def test_every_violated_fixture_is_found_whatever_comes_first_and_each_is_described():
+    """The check before enabling looks at every constraint, also those after the joint limits in
+    the list (which it skips: a joint beyond its limit is the QP's to bring back), and the message
+    names each violated row, safe and restricted zones each in its own words, "; " between them."""
+    from bridge.watchdogs import describe_violations, fixture_violations
+    from controllers.constraints import JointLimits
+
+    d = _data("infant-peg-transfer")
+    d["constraints"][1]["center"] = [-0.03, 0.01, 0.08]   # the left entry point 10 mm off the shaft
+    sc = A.build_scene(W.parse(d, "run.toml"))
+    limits = [c for c in sc.constraints if isinstance(c, JointLimits)]
+    others = [c for c in sc.constraints if not isinstance(c, JointLimits)]
+    assert limits and others
+    found = fixture_violations([*limits, *others], sc.kins, sc.q0)
+    assert [f[0] for f in found] == ["left/entry_sphere"]
+    two = [("a/plane", 0.001, 0.002, "restricted"), ("b/entry", 0.012, 0.002, "safe")]
+    assert describe_violations(two) == ("a/plane inside the restricted zone (distance 1.000 mm, d_safe 2.000 mm); "
+                                        "b/entry outside the safe zone (distance 12.000 mm, d_safe 2.000 mm)")
