@@ -300,6 +300,7 @@ def can(seconds: float = 5.0, period_s: float = SHIPPED_PERIOD_S) -> dict:
                 for d in devs:
                     _ok(d.configure(), d)
                     _ok(d.activate(), d)
+                    d.request_state("enable")     # (activate stops at SWITCHED ON; the loop's cycles enable)
                 virtual["round_trip_us"] = _pct(_round_trips(devs[0], seconds))
                 virtual["sync_to_tpdo_us"] = _pct(_sync_to_tpdo(devs, seconds, period_s))
             finally:
@@ -347,6 +348,7 @@ def _other_process(work: pathlib.Path, transport: str, seconds: float, period_s:
             res["configure_s"] = round(time.perf_counter() - t, 3)
             for d in devs:
                 _ok(d.activate(), d)
+                d.request_state("enable")         # (activate stops at SWITCHED ON; the loop's cycles enable)
             res["round_trip_us"] = _pct(_round_trips(devs[0], seconds))
             res["sync_to_tpdo_us"] = _pct(_sync_to_tpdo(devs, seconds, period_s))
             res["driver_cycle_us"] = _driver_cycles(devs, seconds, period_s)

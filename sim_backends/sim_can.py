@@ -108,6 +108,7 @@ class SimDrive:
             (P.ABORT_CONNECTION, 0): 0, (P.ERROR_BEHAVIOUR, 0): 1, (P.ERROR_BEHAVIOUR, 1): 0,
             (P.CONTROLWORD, 0): 0, (P.TARGET_POSITION, 0): int(position), (0x6065, 0): 0x7FFFFFFF,
         }
+        self._power_on_od = dict(self.od)
 
     # ------------------------------------------------------------------ injection
     def inject(self, what: str, code: int = 0x2310, register: int = 0x03) -> None:
@@ -189,6 +190,14 @@ class SimDrive:
         if new is None:
             return
         if cmd in (P.NMT_RESET_NODE, P.NMT_RESET_COMM):
+            # CiA 301: a reset restores the objects to their power-on values (reset communication
+            # those of 0x1000-0x1FFF only): PDOs, heartbeat, the watch on the bridge are gone
+            for key, value in self._power_on_od.items():
+                if cmd == P.NMT_RESET_NODE or key[0] < 0x2000:
+                    self.od[key] = value
+            self.watched_t = None
+            if cmd == P.NMT_RESET_NODE:
+                self.state, self.ref, self.qd = P.State.SWITCH_ON_DISABLED, self.q, 0.0
             self.send(P.HEARTBEAT_BASE + self.node, bytes([P.HB_BOOTUP]))
         if new != P.HB_OPERATIONAL and self.state is P.State.OPERATION_ENABLED:
             self.state = P.State.SWITCH_ON_DISABLED        # leaving operational: the drive powers off

@@ -125,8 +125,20 @@ def test_configure_maps_the_pdos_sets_csp_and_heartbeat_and_activate_enables_wit
                 assert d.od[(P.HEARTBEAT_CONSUMER, 1)] == (127 << 16) | 200   # watches the bridge, 200 ms
                 assert d.od[(P.ABORT_CONNECTION, 0)] == 1 and d.od[(P.ERROR_BEHAVIOUR, 1)] == 1
                 assert d.watched_t is None and not d.targets
-        # the loop: its first cycle carries the bridge's heartbeat, the next ones the last step
+        # nothing more without an enable: the walk waits at SWITCHED ON, the snapshot DISABLED
         cmd = SlaveCommand(np.array([ax.to_si(ax.target) for ax in dev.axes]), np.zeros(7))
+        for k in range(10):
+            t = 0.98 + 0.002 * k
+            dev.read(t)
+            dev.write(t, cmd)
+            net.pump(t)
+        assert dev.read(0.999).state is OperatingState.DISABLED
+        assert all(d.state is P.State.SWITCHED_ON for bus, ds in net.drives.items() if bus.startswith("left") for d in ds)
+        assert "at SWITCHED ON" not in (dev.not_ready(0.999, 1.0) or "")
+        # enable: the next cycle carries the bridge's heartbeat, the one after the last step
+        dev.request_state("enable")
+        assert dev.not_ready(0.999, 1.0) == "402 state walk: at SWITCHED ON, waiting for the bridge's heartbeat to " \
+            "reach every bus"
         for k in range(6):
             t = 1.0 + 0.002 * k
             snap = dev.read(t)
@@ -602,8 +614,8 @@ def test_a_run_that_starts_disabled_leaves_no_drive_energized_and_enables_on_req
     with r.net.serving():
         assert r.b.startup(), [e.message for e in r.b.events]
     r.cycle(5)
-    for dev in r.system.slaves:                # what activate leaves (the state serve started in)
-        assert {ax.state for ax in dev.axes} == {P.State.OPERATION_ENABLED}, dev.name
+    for dev in r.system.slaves:                # what activate leaves: not energized, not watched yet
+        assert {ax.state for ax in dev.axes} == {P.State.SWITCHED_ON}, dev.name
     r.b.disable_devices()
     r.cycle(20)
     for dev in r.system.slaves:
@@ -901,3 +913,148 @@ def test_an_orderly_stop_after_a_fault_powers_the_quick_stopped_drives_off_and_c
         rig.system.slaves[0].deactivate()       # (its status stays the FAULT's)
     assert {d.state for d in left} == {P.State.SWITCH_ON_DISABLED}
     assert {d.od[(P.HEARTBEAT_CONSUMER, 1)] for d in left} == {0}
+
+
+# ----------------------------------------------------------------------------- review hR3
+def _reboot(d, autostart):
+    """A drive power-cycles (review hR3): its objects back to their power-on values (0x1016:1 = 0,
+    0x6007 = 0, 0x1029:1 = 0), SWITCH ON DISABLED, the boot-up heartbeat; with ``autostart`` it
+    goes NMT operational by itself (a mapping stored at commissioning, say)."""
+    stored = {k: v for k, v in d.od.items() if 0x1400 <= k[0] <= 0x1A01 or k[0] in (0x6060, 0x6061, 0x1017)}
+    d._nmt(P.NMT_RESET_NODE)
+    assert d.od[(P.HEARTBEAT_CONSUMER, 1)] == 0 and d.od[(P.ABORT_CONNECTION, 0)] == 0
+    if autostart:                  # the PDO mapping, CSP and the heartbeat as stored at commissioning
+        d.od.update(stored)
+        d._nmt(P.NMT_START)
+
+
+@pytest.mark.parametrize("while_disabled", [False, True])
+def test_a_drive_that_reboots_is_a_fault_that_only_a_restart_clears(rig, while_disabled):
+    """A rebooted drive has lost its configuration and its watch on the bridge: the boot-up
+    heartbeat is a FAULT (also while DISABLED), an enable does not clear it (an enable would
+    energize the drive unwatched), and not_ready says to restart."""
+    _following(rig)
+    if while_disabled:
+        rig.b.disable()
+        rig.cycle(20)
+    d = rig.net.drive("left-a", 1)
+    _reboot(d, autostart=True)
+    rig.cycle(3)
+    dev = rig.system.slaves[0]
+    assert dev.fault_reason is not None and "node 1 on bus left-a (joint 1): rebooted" in dev.fault_reason
+    rig.b.enable()
+    rig.cycle(300)
+    assert d.state is not P.State.OPERATION_ENABLED and rig.b.state is not TeleopState.FOLLOWING
+    assert "restart the bridge" in dev.not_ready(1.0 + rig.k * rig.dt, 1.0)
+
+
+def test_after_a_watch_lapse_an_enable_energizes_only_after_a_new_heartbeat(rig):
+    """Bus left-a's sends fail for 0.3 s: its drives fault on the watch (their consumer then waits
+    for the next heartbeat). The bus comes back just after a heartbeat slot and the operator
+    enables: no drive is ever OPERATION ENABLED without its watch running (the enable re-arms the
+    walk on a heartbeat sent after it)."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    link = dev.links["left-a"]
+
+    def fail(msg, timeout=None):
+        raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
+    link.bus.send = fail
+    rig.cycle(150)
+    a = rig.net.drives["left-a"]
+    assert all(d.state is P.State.FAULT and d.watched_t is None for d in a)
+    nxt = dev._hb_next
+    while dev._hb_next == nxt:                 # just past a heartbeat slot (it failed on left-a)
+        rig.cycle(1)
+    del link.bus.send
+    rig.b.enable()
+    for _ in range(60):
+        rig.cycle(1)
+        assert not [d.node for d in rig.net.all_drives() if d.state is P.State.OPERATION_ENABLED and d.watched_t is None]
+    assert {d.state for d in a} == {P.State.OPERATION_ENABLED}
+
+
+def test_a_disable_after_a_fault_powers_the_quick_stopped_drives_off(rig):
+    _following(rig)
+    rig.net.drive("left-b", 5).inject("emcy", 0x2310, 0x03)
+    rig.until(lambda: rig.b.state is TeleopState.FAULT, 3, "FAULT")
+    rig.net.drive("left-b", 5).clear()
+    rig.b.disable()
+    rig.cycle(20)
+    assert rig.b.state is TeleopState.DISABLED
+    left = [d for bus, ds in rig.net.drives.items() if bus.startswith("left") for d in ds if d.node != 5]
+    assert {d.state for d in left} == {P.State.SWITCH_ON_DISABLED}
+
+
+def test_when_one_robot_fails_to_start_the_other_is_not_energized():
+    """Bridge.startup goes on after a device fails (every failure is reported) and the bridge is
+    in FAULT: the robot that did start stays at SWITCHED ON (activate leaves the last step to an
+    enable), never OPERATION ENABLED, however long the loop runs."""
+    r = Rig()
+    try:
+        def boom():
+            raise RuntimeError("injected configure failure")
+        r.system.slaves[1].on_configure = boom
+        with r.net.serving():
+            assert not r.b.startup()
+        r.cycle(200)
+        assert r.b.state is TeleopState.FAULT
+        left = [d for bus, ds in r.net.drives.items() if bus.startswith("left") for d in ds]
+        assert {d.state for d in left} == {P.State.SWITCHED_ON}
+    finally:
+        r.close()
+
+
+@pytest.mark.parametrize("period, watch, ok", [(0.002, 0.019, False), (0.002, 0.02, True), (0.003, 0.029, False),
+                                               (0.003, 0.03, True), (0.002, 0.0, True)])
+def test_a_watch_shorter_than_20_ms_or_10_periods_is_a_config_error(period, watch, ok):
+    data = _data()
+    data["loop"]["period_s"] = period
+    data["can"]["bridge_heartbeat_timeout_s"] = watch
+    if ok:
+        W.parse(data, "x.toml", base_dir=CONFIGS)
+    else:
+        with pytest.raises(W.ConfigError) as info:
+            W.parse(data, "x.toml", base_dir=CONFIGS)
+        assert any(e.path == "can.bridge_heartbeat_timeout_s" and "too short a watch" in e.message
+                   for e in info.value.errors), str(info.value)
+
+
+def test_a_bus_whose_sync_failed_gets_no_heartbeat(rig):
+    rig.start()
+    link = rig.system.slaves[0].links["left-b"]
+    real = link.bus.send
+
+    def send(msg, timeout=None):
+        if msg.arbitration_id == P.SYNC_ID:
+            raise can.CanOperationError("ENOBUFS")
+        return real(msg, timeout)
+    link.bus.send = send
+    rig.cycle(3)
+    assert all(d.watched_t is None for d in rig.net.drives["left-b"])
+    assert all(d.watched_t is not None for d in rig.net.drives["left-a"])
+
+
+def test_an_enable_re_arms_the_walk_on_a_heartbeat_sent_after_it(rig):
+    """The heartbeats on bus left-a are lost on the way for 0.3 s (the sends succeed: a wire
+    problem the controller does not report), so its drives fault on the watch and wait for the
+    next heartbeat. An enable just past a heartbeat slot: the walk energizes no drive before a
+    heartbeat sent after the enable, so no drive is OPERATION ENABLED with its watch not running."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    a = rig.net.drives["left-a"]
+    hear = {d: d.on_frame for d in a}
+    for d in a:
+        d.on_frame = (lambda real: lambda cob, data, now: None if cob == 0x77F else real(cob, data, now))(hear[d])
+    rig.cycle(150)
+    assert all(d.state is P.State.FAULT and d.watched_t is None for d in a)
+    for d in a:
+        d.on_frame = hear[d]
+    nxt = dev._hb_next
+    while dev._hb_next == nxt:                 # just past a heartbeat slot (not heard on left-a)
+        rig.cycle(1)
+    rig.b.enable()
+    for _ in range(60):
+        rig.cycle(1)
+        assert not [d.node for d in rig.net.all_drives() if d.state is P.State.OPERATION_ENABLED and d.watched_t is None]
+    assert {d.state for d in a} == {P.State.OPERATION_ENABLED}

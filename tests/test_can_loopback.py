@@ -417,6 +417,7 @@ def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_
     try:
         for d in devs:
             assert d.configure().ok and d.activate().ok, d.status.message
+            d.request_state("enable")          # (activate stops at SWITCHED ON; the bridge enables)
         q0 = [np.array([ax.to_si(ax.target) for ax in d.axes]) for d in devs]     # where activate left them
         n0 = [d.read(time.monotonic()).seq for d in devs]
         period, cycles, t_next = 0.005, 100, time.monotonic()

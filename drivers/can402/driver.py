@@ -58,6 +58,12 @@ from . import protocol as P
 from .settings import Can402Axis, Can402Settings, CanBus, CanSection
 
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
+def _power_off(ax) -> int:
+    """The controlword that de-energizes an axis: Shutdown (0x06) leaves OPERATION ENABLED, but
+    from QUICK STOP ACTIVE only disable voltage (0x00) does (CiA 402)."""
+    return P.CW_DISABLE_VOLTAGE if ax.state is P.State.QUICK_STOP_ACTIVE else P.CW_SHUTDOWN
+
+
 # the 402 states in which a drive's power stage is off (its watch on the bridge may be cleared)
 _DEENERGIZED = (P.State.SWITCH_ON_DISABLED, P.State.READY_TO_SWITCH_ON, P.State.SWITCHED_ON,
                 P.State.NOT_READY_TO_SWITCH_ON, P.State.FAULT)
@@ -338,7 +344,10 @@ class Can402Slave(SlaveDevice):
         self._hb_period = can.bridge_heartbeat_ms * 1e-3
         self._hb_next: float | None = None    # when the next one is due (None: at the next cycle)
         self._watched = can.bridge_consumer_ms > 0
-        self._watch_armed = False             # a heartbeat went out on every bus since the last activate
+        self._configured = False              # configure finished (a boot-up heartbeat after it: a reboot)
+        self._rebooted: set[str] = set()      # axes that rebooted since configure (latched)
+        self._watch_armed = False             # a heartbeat went out on every bus since the last enable
+        self._beat_sent = False               # a heartbeat went out on some bus since the last activate
         self._failed_links: set[str] = set()  # the buses whose last cycle's send failed
         self.heartbeats_sent = 0
 
@@ -346,6 +355,8 @@ class Can402Slave(SlaveDevice):
     def on_configure(self) -> None:
         """Open the buses; per axis: NMT pre-operational, PDO mapping, CSP mode, heartbeat, NMT start."""
         self._new_run()
+        self._configured = False
+        self._rebooted = set()
         for link in self.links.values():
             link.open()
         t = self.can.sdo_timeout_s
@@ -401,6 +412,7 @@ class Can402Slave(SlaveDevice):
                        f"{ax.label} (last: {P.HB_NAMES.get(ax.hb_state, 'none') if ax.hb_state is not None else 'none'})"
                        for ax in self.axes if ax.hb_state != P.HB_OPERATIONAL)
                    + f" within {self.can.state_timeout_s:g} s")
+        self._configured = True
 
     def _consumer_step(self, ms: int) -> tuple:
         """The SDO step that sets (ms > 0) or clears (0) the drive's watch on the bridge's
@@ -430,7 +442,10 @@ class Can402Slave(SlaveDevice):
             if self._fault is not None:
                 raise CanSetupError(f"while enabling: {self._fault}")
             self._walk_step()
-            if not self._walking or (self._watched and self._waiting_for_watch()):
+            if not self._walking:
+                break
+            if self._watched and self._waiting_for_watch():
+                self._walking = False   # the rest of the walk is the bridge's enable (on_request_state)
                 break
             if now > t_end:
                 raise CanSetupError(f"402 state walk to {goal} timed out after {self.can.state_timeout_s:g} s: "
@@ -441,7 +456,7 @@ class Can402Slave(SlaveDevice):
 
     def _new_run(self) -> None:
         """Before a configure or an activate: no loop yet, no heartbeat sent, the watch not armed."""
-        self._loop_started = self._watch_armed = False
+        self._loop_started = self._watch_armed = self._beat_sent = False
         self._hb_next = None
         self._failed_links = set()
 
@@ -597,6 +612,12 @@ class Can402Slave(SlaveDevice):
         if state not in P.HB_NAMES:
             return self._bad(ax.link, "garbage heartbeat", P.HEARTBEAT_BASE + ax.node)
         ax.hb_t, ax.hb_state = now, state
+        if state == P.HB_BOOTUP and self._configured:
+            # the drive rebooted: its configuration (PDOs, CSP, its watch on the bridge) is gone,
+            # and an enable would energize it unwatched; only a restart (configure) clears this
+            self._rebooted.add(ax.label)
+            self._trip(f"{ax.label}: rebooted (boot-up heartbeat): its configuration and its watch on the bridge "
+                       "are gone; restart the bridge")
         if (self._running or self._walking) and self._loop_started and state != P.HB_OPERATIONAL:
             self._trip(f"{ax.label}: left NMT operational (heartbeat says {P.HB_NAMES[state]})")
 
@@ -622,6 +643,10 @@ class Can402Slave(SlaveDevice):
 
     def _begin_walk(self) -> None:
         self._walking, self._running, self._reset_edge = True, False, False
+        # the drives may have stopped watching (a lapse, a bus that failed): each enable energizes
+        # them only after a heartbeat went out on every bus since (the next cycle's)
+        self._watch_armed = False
+        self._hb_next = None
 
     def _walk_step(self) -> None:
         """One step of every axis towards OPERATION ENABLED, target = actual (no jump). While the
@@ -696,9 +721,11 @@ class Can402Slave(SlaveDevice):
                 link.flush()
                 if beat:
                     self.heartbeats_sent += 1
+                    self._beat_sent = True
             except Exception as exc:   # can.CanError, OSError (ENOBUFS on a full SocketCAN queue), a lost link
                 link.discard()         # nothing of this bus stays held for a later write
                 self._failed_links.add(link.name)
+                self._watch_armed = False
                 what = (f"bus {link.name}" if at is None else f"SYNC on bus {link.name}" if at == "sync" else
                         f"RPDOs and SYNC on bus {link.name}" if at == "flush" else
                         f"the bridge's heartbeat on bus {link.name}" if at == "heartbeat" else f"RPDO1 to {at.label}")
@@ -706,7 +733,7 @@ class Can402Slave(SlaveDevice):
                 failed = failed or self._fault
         if failed is not None:
             raise RuntimeError(self._fault)
-        if beat:
+        if beat and not self._failed_links:
             self._watch_armed = True   # every bus had its heartbeat: the walk may energize the drives
         self._syncs += 1
         self._sync_t = now
@@ -781,6 +808,8 @@ class Can402Slave(SlaveDevice):
         if command == "enable":
             if self._running and self._fault is None:
                 return
+            if self._rebooted:        # latched until a restart: its configuration is gone
+                return
             self._fault = None
             self.status = DeviceStatus()
             for ax in self.axes:     # a heartbeat that is still missing trips again at the next read
@@ -789,14 +818,18 @@ class Can402Slave(SlaveDevice):
         elif command == "disable":
             self._running = self._walking = False
             for ax in self.axes:
-                ax.controlword = P.CW_SHUTDOWN
+                ax.controlword = _power_off(ax)
                 ax.target = ax.position
 
     def not_ready(self, now: float, timeout_s: float) -> str | None:
         for link in self.links.values():
             if link.lost is not None:
                 return f"bus {link.name}: {link.lost}: restart the bridge to connect again"
+        if self._rebooted:
+            return f"{', '.join(sorted(self._rebooted))} rebooted: restart the bridge to configure it again"
         if self._walking:
+            if self._watched and not self._watch_armed and self._waiting_for_watch():
+                return "402 state walk: at SWITCHED ON, waiting for the bridge's heartbeat to reach every bus"
             return "402 state walk: " + (self._walk_report() or "finishing")
         for ax in self.axes:
             if ax.hb_state is not None and ax.hb_state != P.HB_OPERATIONAL:
@@ -813,8 +846,7 @@ class Can402Slave(SlaveDevice):
     def on_deactivate(self) -> None:
         """Shutdown (0x06) to every drive: power stage off, the brakes hold."""
         for ax in self.axes:
-            # Shutdown (0x06) leaves OPERATION ENABLED; from QUICK STOP ACTIVE only disable voltage does
-            ax.controlword = P.CW_DISABLE_VOLTAGE if ax.state is P.State.QUICK_STOP_ACTIVE else P.CW_SHUTDOWN
+            ax.controlword = _power_off(ax)
             ax.target = ax.position
         self._running = self._walking = False
         if all(link.bus is not None for link in self.links.values()):
@@ -831,9 +863,9 @@ class Can402Slave(SlaveDevice):
         did not answer, or that is still OPERATION ENABLED or in QUICK STOP ACTIVE keeps the watch
         and faults when the heartbeat stops, which is safe. Said in a notice."""
         self._loop_started = False
-        if not self._watched or not self._watch_armed:
+        if not self._watched or not self._beat_sent:   # no heartbeat went out: no drive watches
             return
-        self._watch_armed = False
+        self._watch_armed = self._beat_sent = False
         index, sub, value, size, what = self._consumer_step(0)
         kept, timeout = [], min(self.can.sdo_timeout_s, 0.1)
         for ax in self.axes:
