@@ -227,12 +227,15 @@ def test_the_bridge_follows_on_simulated_can_drives(rig):
 
 
 # ----------------------------------------------------------------------------- faults
-def _send_failure(rig, d):
-    link = rig.system.slaves[0].links["left-b"]
-
+def _fail_sends(link):
+    """Every send on ``link`` fails as a full SocketCAN queue does (``del link.bus.send`` ends it)."""
     def fail(msg, timeout=None):
         raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
     link.bus.send = fail
+
+
+def _send_failure(rig, d):
+    _fail_sends(rig.system.slaves[0].links["left-b"])
 
 
 FAULTS = {
@@ -834,10 +837,7 @@ def test_deactivate_leaves_the_watch_on_a_drive_it_could_not_de_energize(rig):
     _following(rig)
     dev = rig.system.slaves[0]
     link = dev.links["left-a"]
-
-    def fail(msg, timeout=None):
-        raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
-    link.bus.send = fail
+    _fail_sends(link)
     with rig.net.serving():
         for d in rig.system.slaves:
             d.deactivate()
@@ -956,10 +956,7 @@ def test_after_a_watch_lapse_an_enable_energizes_only_after_a_new_heartbeat(rig)
     _following(rig)
     dev = rig.system.slaves[0]
     link = dev.links["left-a"]
-
-    def fail(msg, timeout=None):
-        raise can.CanOperationError("Failed to transmit: No buffer space available [Error Code 105]")
-    link.bus.send = fail
+    _fail_sends(link)
     rig.cycle(150)
     a = rig.net.drives["left-a"]
     assert all(d.state is P.State.FAULT and d.watched_t is None for d in a)
