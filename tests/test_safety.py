@@ -662,3 +662,24 @@ def test_a_master_position_beyond_10_m_is_a_fault_naming_it_not_an_exception(big
     assert b.state is TeleopState.FAULT and len(faults) == 1, [e.message for e in b.events[-4:]]
     assert faults[0].code is Code.MASTER_NON_FINITE and "beyond 10 m" in faults[0].message
     assert not any(e.code is Code.EXCEPTION for e in b.events)
+
+
+@pytest.mark.parametrize("kind", ["slave", "master"])
+def test_a_device_that_says_it_is_not_ready_keeps_the_bridge_enabling_with_its_reason(kind):
+    """A driver's own verdict (``not_ready``, asked with the watchdog's timeout in seconds: a
+    stream too slow for it, a CAN walk still going) holds ENABLING: one DEVICE_TOO_SLOW warning
+    quoting it, no pair aligns; once the device is ready the bridge enables."""
+    b, runner, slaves, masters = _quick_bridge()
+    dev = slaves[0] if kind == "slave" else masters[0]
+    cycles = b.params.slave_timeout_cycles if kind == "slave" else b.params.master_timeout_cycles
+    ready = [False]
+    dev.not_ready = lambda now, timeout_s: None if ready[0] else f"stream at 10 Hz, needs {1.0 / timeout_s:.0f} Hz"
+    st = _Stepper(b, runner)
+    st.step(50)
+    assert b.state is TeleopState.ENABLING
+    slow = [e for e in b.events if e.code is Code.DEVICE_TOO_SLOW]
+    want = f"not following yet: stream at 10 Hz, needs {1.0 / (cycles * DT):.0f} Hz"
+    assert len(slow) == 1 and slow[0].source == dev.name and slow[0].message == want, [e.message for e in slow]
+    ready[0] = True
+    st.until(lambda: b.state is not TeleopState.ENABLING, 50)
+    assert all(pr.state in (TeleopState.ALIGNING, TeleopState.FOLLOWING) for pr in b.pairs)

@@ -600,3 +600,22 @@ def test_every_violated_fixture_is_found_whatever_comes_first_and_each_is_descri
     two = [("a/plane", 0.001, 0.002, "restricted"), ("b/entry", 0.012, 0.002, "safe")]
     assert describe_violations(two) == ("a/plane inside the restricted zone (distance 1.000 mm, d_safe 2.000 mm); "
                                         "b/entry outside the safe zone (distance 12.000 mm, d_safe 2.000 mm)")
+
+
+@pytest.mark.parametrize("zone", ["restricted", "safe"])
+def test_a_robot_exactly_at_d_safe_is_no_fixture_violation(zone):
+    """At exactly d_safe a robot is on the boundary the VFI allows (d >= d_safe restricted, d <=
+    d_safe safe): not a violation; a hair inside is. A plane through z = 0 and d_safe the tip's z
+    make the distance equal d_safe to the last bit."""
+    from bridge.watchdogs import fixture_violations
+    from controllers import constraints as C
+
+    sc = A.build_scene(W.parse(_data("infant-peg-transfer"), "run.toml"))
+    k = sc.kins[0]
+    k.update(sc.q0[0])
+    z = float(k.t[2])
+    assert z > 0.0
+    for d_safe, violated in ((z, False), (np.nextafter(z, np.inf if zone == "restricted" else -np.inf), True)):
+        plane = C.PointPlane("floor", C.RobotPoint(0), [[0.0, 0.0, 1.0]], [0.0], zone=zone, d_safe=float(d_safe))
+        found = fixture_violations([plane], sc.kins, sc.q0)
+        assert bool(found) is violated, (zone, d_safe, found)
