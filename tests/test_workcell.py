@@ -323,7 +323,8 @@ def test_a_robot_that_starts_inside_a_fixture_is_reported_and_not_enabled(tmp_pa
     b = res.bridge
     assert b.state is TeleopState.FAULT and b.fault_reason.startswith("bridge: not enabling: board inside")
     (ev,) = [e for e in b.events if e.code == "start_in_fixture"]
-    assert "distance -10.000 mm" in ev.message
+    assert ev.message == ("not enabling: board inside the restricted zone (distance -10.000 mm, d_safe 2.000 mm); "
+                          "move the robot out by hand and enable again")
     assert not any(e.code == "enabled" for e in b.events)
     rec = res.bridge.recorder    # the right robot was held where it stands (one encoder quantum)
     assert rec.n > 100 and np.allclose(rec.q_cmd[rec.n - 1, b.qp.cols[1]], b.scene.q0[1], atol=2e-5)
