@@ -241,3 +241,19 @@ def test_a_master_position_beyond_10_m_on_any_axis_is_no_pose(x, ok):
         assert (f is None) is ok
         if not ok:
             assert f.code is Code.MASTER_NON_FINITE and "beyond 10 m" in f.message
+
+
+def test_quat_ok_weighs_every_component_alike():
+    """The norm check adds all four squares: a unit quaternion along any axis is usable (a half
+    turn about z included), one of norm 2.1 along any axis is not."""
+    for axis in range(4):
+        q = np.zeros(4)
+        q[axis] = 1.0
+        assert WD.quat_ok(q)
+        q[axis] = 2.1
+        assert not WD.quat_ok(q)
+    assert WD.quat_ok(np.array([0.1, 0.1, 0.1, 0.98]))
+
+
+def test_a_master_position_of_the_wrong_shape_is_named_as_such_while_enabling():
+    assert WD.master_unusable(master(position=np.zeros(2)), NOW, LIM) == "master position of shape (2,), expected (3,)"
