@@ -1055,3 +1055,23 @@ def test_an_enable_re_arms_the_walk_on_a_heartbeat_sent_after_it(rig):
         rig.cycle(1)
         assert not [d.node for d in rig.net.all_drives() if d.state is P.State.OPERATION_ENABLED and d.watched_t is None]
     assert {d.state for d in a} == {P.State.OPERATION_ENABLED}
+
+
+def test_a_heartbeat_on_the_bridges_node_heard_in_the_set_up_fails_the_activate():
+    """Another device on the bridge's node, heard in the set-up (here between configure and
+    activate): activate fails naming it, rather than clearing the fault it was (review hR3)."""
+    wc = _wc()
+    net = sim_can.network_for(wc)
+    dev = A.build(wc).slaves[0]
+    other = can.Bus(interface="virtual", channel=wc.can.buses[0].channel)
+    try:
+        with net.serving():
+            assert dev.configure().ok
+            other.send(can.Message(arbitration_id=0x77F, data=[5], is_extended_id=False))
+            st = dev.activate()
+        assert not st.ok and "bus left-a: another device sends heartbeats as node 127" in st.message, st.message
+        assert not any(d.state is P.State.SWITCHED_ON for d in net.all_drives())
+    finally:
+        other.shutdown()
+        dev.shutdown()
+        net.close()

@@ -346,6 +346,7 @@ class Can402Slave(SlaveDevice):
         self._watched = can.bridge_consumer_ms > 0
         self._configured = False              # configure finished (a boot-up heartbeat after it: a reboot)
         self._rebooted: set[str] = set()      # axes that rebooted since configure (latched)
+        self._foreign: str | None = None      # another device heard on the bridge's node (until configure)
         self._watch_armed = False             # a heartbeat went out on every bus since the last enable
         self._beat_sent = False               # a heartbeat went out on some bus since the last activate
         self._failed_links: set[str] = set()  # the buses whose last cycle's send failed
@@ -357,6 +358,7 @@ class Can402Slave(SlaveDevice):
         self._new_run()
         self._configured = False
         self._rebooted = set()
+        self._foreign = None
         for link in self.links.values():
             link.open()
         t = self.can.sdo_timeout_s
@@ -430,6 +432,8 @@ class Can402Slave(SlaveDevice):
             self._sdo_write(ax, *self._consumer_step(self.can.bridge_consumer_ms), self.can.sdo_timeout_s)
             pos = self._sdo_read(ax, P.POSITION_ACTUAL, 0, "position actual 0x6064", self.can.sdo_timeout_s)
             ax.position = ax.target = pos - (1 << 32) if pos >= 1 << 31 else pos
+        if self._foreign is not None:       # heard in the set-up: the reset below must not hide it
+            raise CanSetupError(self._foreign)
         self._fault = None
         self.status = DeviceStatus()
         self._begin_walk()
@@ -601,9 +605,10 @@ class Can402Slave(SlaveDevice):
     def _foreign_heartbeat(self, link: _Link, data: bytes, now: float) -> None:
         # the bridge never receives its own frames: this is another device on the bridge's node
         self._bad(link, "a heartbeat on the bridge's node", self._hb_cob)
-        self._trip(f"bus {link.name}: another device sends heartbeats as node {self.can.bridge_node}, the "
-                   "bridge's own (can.bridge_node): the drives' watch on the bridge cannot be trusted; find it "
-                   "or give the bridge another node")
+        self._foreign = (f"bus {link.name}: another device sends heartbeats as node {self.can.bridge_node}, the "
+                         "bridge's own (can.bridge_node): the drives' watch on the bridge cannot be trusted; find it "
+                         "or give the bridge another node")
+        self._trip(self._foreign)
 
     def _heartbeat(self, ax: _Axis, data: bytes, now: float) -> None:
         if len(data) != 1:
