@@ -7,10 +7,12 @@ RPDO1 = controlword 0x6040 + target position 0x607A, TPDO1 = statusword 0x6041 +
 0x6064 and (``velocity_pdo``) TPDO2 = velocity actual 0x606C, both sent on every SYNC, sets
 0x6060 = 8 and checks 0x6061, sets the heartbeat producer 0x1017 and the drive's watch on the
 bridge (heartbeat consumer 0x1016:1: node ``can.bridge_node``, ``can.bridge_heartbeat_timeout_s``),
-and starts the node (NMT operational, confirmed by its heartbeat). ``activate`` sets the drive's watch on the bridge, reads
-each position, sets the target to it and walks the 402 state machine with PDOs (no jump: the target
-is the actual position at every step) to SWITCHED ON when the drives watch the bridge (the loop's
-first heartbeat then lets the walk take its last step, 0x0F) or to OPERATION ENABLED when not. The SDOs are expedited, written here on python-can: the ``canopen``
+and starts the node (NMT operational, confirmed by its heartbeat). ``activate`` sets the drive's
+watch on the bridge, reads each position, sets the target to it and walks the 402 state machine
+with PDOs (no jump: the target is the actual position at every step) to SWITCHED ON when the
+drives watch the bridge (an enable then takes the last step, 0x0F, once a heartbeat sent since
+that enable has gone out on every bus) or to OPERATION ENABLED when not. The SDOs are expedited,
+written here on python-can: the ``canopen``
 library is not used (its 402 state changes block for up to a second, and the driver needs only a
 dozen standard objects, so no EDS file is read).
 
@@ -19,7 +21,8 @@ takes the TPDOs that answered the previous SYNC; ``write`` sends each axis its R
 SYNC: the bridge's loop is the SYNC producer. Every quarter of ``bridge_heartbeat_timeout_s`` the
 cycle also carries the bridge's heartbeat on each bus: a bridge that dies or hangs leaves every
 drive FAULT (EMCY 0x8130) within that time, not energized at its last target. The watch starts
-with the first heartbeat, from the loop, and an orderly deactivate clears it (0x1016:1 = 0). A cycle whose write did not happen (the bridge
+with the first heartbeat, from the loop, and an orderly deactivate clears it (0x1016:1 = 0) on
+every drive it finds de-energized. A cycle whose write did not happen (the bridge
 disabled, say) gets its RPDOs (the held target) and SYNC at the next read, so the drives' TPDOs
 and the watchdogs keep going. A joint sample is published (new ``seq``, stamped with the read
 that took it: its arrival, within one period of the SYNC it answered) only when every axis
@@ -58,6 +61,9 @@ from . import protocol as P
 from .settings import Can402Axis, Can402Settings, CanBus, CanSection
 
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
+_HB_OPERATIONAL = bytes([P.HB_OPERATIONAL])      # the bridge's heartbeat frame's data
+
+
 def _power_off(ax) -> int:
     """The controlword that de-energizes an axis: Shutdown (0x06) leaves OPERATION ENABLED, but
     from QUICK STOP ACTIVE only disable voltage (0x00) does (CiA 402)."""
@@ -316,7 +322,8 @@ class Can402Slave(SlaveDevice):
             self._handlers[(b, P.TPDO2_BASE + n)] = (self._tpdo2, ax)
             self._handlers[(b, P.HEARTBEAT_BASE + n)] = (self._heartbeat, ax)
             self._handlers[(b, P.EMCY_BASE + n)] = (self._emcy, ax)
-        if can.bridge_consumer_ms > 0:
+        self._watched = can.bridge_consumer_ms > 0
+        if self._watched:
             for link in self.links.values():
                 self._handlers[(link.name, P.HEARTBEAT_BASE + can.bridge_node)] = (self._foreign_heartbeat, link)
         self.bad: collections.Counter = collections.Counter()     # (bus, reason) -> frames
@@ -343,7 +350,6 @@ class Can402Slave(SlaveDevice):
         self._hb_cob = P.HEARTBEAT_BASE + can.bridge_node
         self._hb_period = can.bridge_heartbeat_ms * 1e-3
         self._hb_next: float | None = None    # when the next one is due (None: at the next cycle)
-        self._watched = can.bridge_consumer_ms > 0
         self._configured = False              # configure finished (a boot-up heartbeat after it: a reboot)
         self._rebooted: set[str] = set()      # axes that rebooted since configure (latched)
         self._foreign: str | None = None      # another device heard on the bridge's node (until configure)
@@ -655,8 +661,8 @@ class Can402Slave(SlaveDevice):
 
     def _walk_step(self) -> None:
         """One step of every axis towards OPERATION ENABLED, target = actual (no jump). While the
-        drives do not watch the bridge yet (no heartbeat has gone out on every bus: the set-up, and
-        the first cycle of the loop), an axis stops at SWITCHED ON: no drive is energized unwatched."""
+        drives may not watch the bridge (no heartbeat has gone out on every bus since the set-up or
+        the last enable), an axis stops at SWITCHED ON: no drive is energized unwatched."""
         done = True
         self._reset_edge = not self._reset_edge
         hold = self._watched and not self._watch_armed
@@ -721,7 +727,7 @@ class Can402Slave(SlaveDevice):
                 self.syncs_sent += 1
                 if beat:
                     at = "heartbeat"
-                    link.send(self._hb_cob, bytes([P.HB_OPERATIONAL]))
+                    link.send(self._hb_cob, _HB_OPERATIONAL)
                 at = "flush"
                 link.flush()
                 if beat:
