@@ -58,13 +58,15 @@ bench: $(STAMP)
 # after MUTATE_TIMEOUT seconds. Pick mutants by name glob, e.g.
 #   make mutate MUTATE_ARGS='controllers.geometry.*'
 # Then `$(BIN)/mutmut show NAME` prints a mutant's diff.
+# The kernels (controllers/kernels.py) run as plain Python there (NUMBA_DISABLE_JIT=1): mutmut's
+# trampolines cannot be compiled, and the mutants of the kernels are then tested like any other.
 MUTATE_ARGS ?= 'controllers.*' 'bridge.watchdogs.*' 'bridge.teleop.xǁBridgeǁ_check*'
 MUTATE_TIMEOUT ?= 7200
 MUTATE_JOBS ?= 1
 
 mutate: $(STAMP)
 	$(BIN)/python -c 'import mutmut' 2>/dev/null || $(BIN)/python -m pip install -q 'mutmut==3.8.1'
-	timeout -s INT -k 60 $(MUTATE_TIMEOUT) $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTATE_ARGS); \
+	NUMBA_DISABLE_JIT=1 timeout -s INT -k 60 $(MUTATE_TIMEOUT) $(BIN)/mutmut run --max-children $(MUTATE_JOBS) $(MUTATE_ARGS); \
 	rc=$$?; $(BIN)/python tools/mutate_summary.py $(MUTATE_ARGS); \
 	if [ $$rc = 124 ]; then echo "mutate: stopped after $(MUTATE_TIMEOUT) s; unchecked mutants remain"; else exit $$rc; fi
 

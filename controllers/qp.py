@@ -40,13 +40,13 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from . import kernels
 from . import quaternion as Q
 from .constraints import Constraint, JointLimits
 
 _S = osqp.SolverStatus
 # The ufunc reductions themselves: ndarray.sum/max/any go through a Python wrapper in numpy's
 # _methods module first (the same reduction, bit for bit, at a few hundred ns more per call).
-_sum, _max, _any = np.add.reduce, np.maximum.reduce, np.logical_or.reduce
 OSQP_INFTY = 1e30
 # Bound on |d2 g / dq2| for every row here (g in m or m^2, q in rad or m): about 10x the largest
 # curvature of a tip or shaft distance of these arms. Caps the drift compensation (see below).
@@ -213,16 +213,18 @@ class TeleopQP:
         # (J_r~^T J_r~ = J_w^T J_w / 4); and f_i = S_i^T v_i with v_i = eta [sqrt(w_i alpha) t~;
         # 2 sqrt(w_i (1 - alpha)) g] (g from ``rotation_term``), so that c v = w eta [alpha t~; (1 - alpha) g].
         # (tiled to each Jacobian's shape: broadcasting a column costs more than the product)
-        self._c6 = [np.tile(np.array([math.sqrt(wi * a)] * 3 + [0.5 * math.sqrt(wi * (1.0 - a))] * 3)[:, None], (1, nk))
-                    for wi, nk in zip(w, sizes)]
+        self._c6 = np.array([[math.sqrt(wi * a)] * 3 + [0.5 * math.sqrt(wi * (1.0 - a))] * 3 for wi in w]).reshape(self.N, 6)
         self._vt = [eta * math.sqrt(wi * a) for wi in w]
         self._vr = [2.0 * eta * math.sqrt(wi * (1.0 - a)) for wi in w]
+        # every robot's tip and shaft Jacobians, copied in each step for the kernel: [robot, frame
+        # (0 tip, 1 shaft), 6, joint] (zero past a robot's joints)
+        self._Jb = np.zeros((self.N, 2, 6, max(sizes, default=0)))
+        self._Jb_tip = [self._Jb[i, 0, :, :nk] for i, nk in enumerate(sizes)]   # (views made once)
+        self._Jb_shaft = [self._Jb[i, 1, :, :nk] for i, nk in enumerate(sizes)]
         self._S = np.zeros((6 * self.N, self.n))
-        self._S_blocks = [self._S[6 * i:6 * i + 6, s] for i, s in enumerate(self.cols)]
         self._v = np.zeros(6 * self.N)
         self._v_blocks = [self._v[6 * i:6 * i + 6] for i in range(self.N)]   # (views made once)
         self._P_full = np.zeros((self.n, self.n))   # S^T S (without Lambda), dense
-        self._P_flat = self._P_full.reshape(-1)
         self._lam_diag = np.concatenate([wi * l2 for wi, l2 in zip(w, self.lam2)]) if self.n else np.zeros(0)
         self._P_dense = np.zeros((self.n, self.n))
 
@@ -262,14 +264,19 @@ class TeleopQP:
                 used.add((robot, j))
                 where.append((robot, j))
             placed.append(where)
-        self._G = [np.zeros((self.m, 6 * len(sl))) for sl in self._slots]
+        # all gradient blocks in one array, robot after robot, slot after slot (the kernel's G)
+        rslot0 = np.cumsum([0] + [len(sl) for sl in self._slots])
+        self._G_all = np.zeros((self.m, 6 * int(rslot0[-1])))
+        self._G = [self._G_all[:, 6 * int(rslot0[i]):6 * int(rslot0[i + 1])] for i in range(self.N)]
+        self._rslot0 = rslot0.astype(np.int64)
+        self._slot_frame = np.array([0 if sk == "tip" else 1 for sl in self._slots for sk in sl], dtype=np.int64)
+        self._shaft_copies = [i for i, sl in enumerate(self._slots) if "shaft" in sl]
         self._rowviews = []
         for i, c in enumerate(self.constraints):
             r0, r1 = int(self.row0[i]), int(self.row0[i + 1])
             grads = [self._G[robot][r0:r1, 6 * j:6 * j + 6] for robot, j in placed[i]]
             c.bind(self.cols, self._slack[r0:r1], self._scale[r0:r1], grads)
             self._rowviews.append((c, self.w[r0:r1], self.dist[r0:r1]))
-        self._chain = [(i, self._G[i], self.W[:, s], sl) for i, (s, sl) in enumerate(zip(self.cols, self._slots)) if sl]
         self.names: list[str] = [nm for c in self.constraints for nm in c.names]
         self.kinds: list[str] = [c.kind for c in self.constraints for _ in range(c.rows)]
         self.d_safe = np.array([c.d_safe for c in self.constraints for _ in range(c.rows)])
@@ -279,13 +286,14 @@ class TeleopQP:
         self._drift_b = np.zeros(self.m)             # predicted slack terms of the previous step
         self._drift_b_next = np.zeros(self.m)
         self._drift_tmp = np.zeros(self.m)
-        self._have_prev = False
+        # [drift compensation on, a previous step to compensate against, every row smooth]
+        self._flags = np.zeros(3, dtype=np.int64)
+        self._flags[0] = bool(config.drift_compensation)
         # Rows that are not one smooth function over a step (the interior branch of a segment
         # distance, which appears and disappears) keep the plain VFI; the others are compensated.
         self._drift_rows = np.array([1.0 if c.smooth_rows is None or c.smooth_rows[r] else 0.0
                                      for c in self.constraints for r in range(c.rows)])
-        self._all_smooth = bool(self._drift_rows.all())   # then the row mask is skipped
-        self._sigma_col = self._scale[:, None]              # (a view made once)
+        self._flags[2] = bool(self._drift_rows.all())   # then the row mask is skipped
         self._inv_dt = 1.0 / config.dt
         self._q_prev = np.zeros(self.n)
         self._dq = np.zeros(self.n)
@@ -296,7 +304,6 @@ class TeleopQP:
         self._B = np.zeros((2, self.n))               # rows lb, ub (before the margin)
         self.lb, self.ub = self._B[0], self._B[1]
         self.v_max = np.concatenate([k.v_max for k in self.kins])
-        self._neg_v_max = -self.v_max
         # a joint step longer than JUMP_PERIODS periods at full speed is a jump (re-enable), not a step
         self._dq_jump2 = float((JUMP_PERIODS * config.dt) ** 2 * (self.v_max @ self.v_max))
         # Joint limits as bound vectors over all joints (no limits: the velocity bound alone).
@@ -308,11 +315,6 @@ class TeleopQP:
             self._JL[0, s] = k.q_min + jl.margin
             self._JL[1, s] = k.q_max - jl.margin
             self._jl_eta[s] = jl.eta_d
-        self._margin2 = np.vstack([np.full(self.n, config.margin), np.full(self.n, -config.margin)])
-        self._jl_eta2 = np.vstack([self._jl_eta, self._jl_eta])
-        self._v_max2 = np.vstack([self.v_max, self.v_max])
-        self._neg_v_max2 = -self._v_max2
-        self._crossed = np.zeros(self.n, dtype=bool)   # where a tightened box would be empty
 
     def _sparsity_and_solver(self) -> None:
         """Set-up 4: the fixed sparsity patterns of P and A = [W; I], the index maps that gather
@@ -332,12 +334,12 @@ class TeleopQP:
         Pcsc, Acsc = self._csc(Pmask), self._csc(Amask)
         # CSC data order is column by column, rows ascending (np.nonzero of the transpose)
         cols_p, rows_p = np.nonzero(Pmask.T)
-        self._pidx = rows_p * n + cols_p
+        self._prow, self._pcol = rows_p.astype(np.int64), cols_p.astype(np.int64)
         cols_a, rows_a = np.nonzero(Amask.T)
         # A's data gathered from W with one index map; the identity rows read the constant 1
-        self._aidx = np.where(rows_a < m, rows_a * n + cols_a, m * n)
+        self._aidx = np.where(rows_a < m, rows_a * n + cols_a, m * n).astype(np.int64)
         # One arena: f | P data | A data | l | u, so one sum checks all of it for NaN and inf.
-        nP, nA = len(self._pidx), len(self._aidx)
+        nP, nA = len(self._prow), len(self._aidx)
         self._arena = np.zeros(n + nP + nA + 2 * (m + n))
         o = 0
         self.f = self._arena[o:o + n]
@@ -348,8 +350,6 @@ class TeleopQP:
         o += nA
         self._LU = self._arena[o:].reshape(2, m + n)
         self.l, self.u = self._LU[0], self._LU[1]
-        self._u_rows, self._LU_bounds = self._LU[1, :m], self._LU[:, m:]
-        self._lb_t, self._ub_t = self._LU_bounds   # its rows, as views made once
         self.l[:] = -OSQP_INFTY
         self.u[:] = OSQP_INFTY
         self._Ax[:] = np.where(rows_a >= m, 1.0, 0.0)
@@ -369,11 +369,22 @@ class TeleopQP:
         self._daqp_bu = np.zeros(m + n)  # DAQP's bounds: the n simple bounds first, then the rows
         self._daqp_bl = np.full(m + n, -1e30)
         self.zero = np.zeros(self.n)
-        self._excess = np.zeros(m + 2 * n)
-        # its three parts as views made once: W x - w, x - ub, lb - x
-        self._excess_parts = self._excess[:m], self._excess[m:m + n], self._excess[m + n:]
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
+        # the kernel's arguments, all of them arrays made once (floats as 0-d reads below)
+        self._kargs = (self._Jb, self._c6, self.col0.astype(np.int64), self._v, self._S, self._P_full, self._prow,
+                       self._pcol, self._Px, self._lam_px, self.f,
+                       self._G_all, self._rslot0, self._slot_frame, self.W,
+                       self._flags, self.w, self._slack, self._scale, self._one_minus_eta_dt, self._drift_rows,
+                       self._drift_a, self._drift_b, self._drift_b_next, self._qall, self._q_prev, self._dq,
+                       self._dq_jump2, float(config.dt), self._inv_dt, DRIFT_CURVATURE_BOUND,
+                       self._JL, self._jl_eta, self.v_max, float(config.margin), self._B, self.l, self.u,
+                       self._W_ext, self._aidx, self._Ax, self._arena)
+        # compile (or load from numba's cache) now, never in the loop: both kernels run once on
+        # this problem's arrays (all zero; nothing a step reads is left changed)
+        kernels.finish_step(*self._kargs)
+        self._flags[1] = 0
+        kernels.violation(self.W, self.w, self.zero, self.lb, self.ub)
 
     @property
     def rows_total(self) -> int:
@@ -401,13 +412,14 @@ class TeleopQP:
         for k, q in zip(self.kins, qs):
             k.update(q)
         te, re = self._assemble_objective(t_d, r_d)
-        self._assemble_constraints(qs)
-        # One finiteness check over what the solver will see: a NaN or inf in q, the targets or
-        # the kinematics propagates into f (and P, from the same Jacobians), A, u or the bounds.
-        if not math.isfinite(float(_sum(self._arena))):
+        total = self._assemble_constraints(qs)
+        # One finiteness check over what the solver will see (the kernel's sum of it): a NaN or
+        # inf in q, the targets or the kinematics propagates into f (and P, from the same
+        # Jacobians), A, u or the bounds.
+        if not math.isfinite(total):
             # this step's rows are no linearisation to compensate the next step against (a NaN
             # kept there would fail the next step too): the next step starts afresh, as after a jump
-            self._have_prev = False
+            self._flags[1] = 0
             bad_input = not all(np.isfinite(a).all() for a in (*qs, *t_d, *r_d))
             return self._fail("non_finite_input" if bad_input else "non_finite_data", t0, te, re)
         x, status, iters, solve_us, solver, accepted = self._solve_with_fallback()
@@ -438,12 +450,13 @@ class TeleopQP:
                         (time.perf_counter() - t0) * 1e6, viol, scaled, np.array(te), np.array(re), solver)
 
     def _assemble_objective(self, t_d, r_d) -> tuple[list[float], list[float]]:
-        """P (in OSQP's data order) and f from the kinematics of every robot; returns the tracking
-        errors (m, rad) per robot. P = S^T S + diag(w Lambda^2) and f = S^T v, one product each,
-        with S the stacked pre-scaled tip Jacobians (see ``_objective_setup``)."""
+        """The objective's per-robot part: each tip Jacobian into the kernel's buffer and the
+        right-hand side v (P = S^T S + diag(w Lambda^2) and f = S^T v with S the stacked,
+        pre-scaled tip Jacobians, see ``_objective_setup``, are the kernel's); returns the
+        tracking errors (m, rad) per robot."""
         te, re = [], []
         for i, k in enumerate(self.kins):
-            np.multiply(k.J6, self._c6[i], out=self._S_blocks[i])
+            self._Jb_tip[i][:] = k.J6
             tx, ty, tz = k.tip_xyz
             dx, dy, dz = t_d[i].tolist()
             ex, ey, ez = tx - dx, ty - dy, tz - dz
@@ -452,52 +465,23 @@ class TeleopQP:
             self._v_blocks[i][:] = (ct * ex, ct * ey, ct * ez, cr * g[0], cr * g[1], cr * g[2])
             te.append(math.sqrt(ex * ex + ey * ey + ez * ez))
             re.append(angle)
-        # (array methods and fancy indexing: cheaper than the np.* functions on these sizes)
-        S = self._S
-        S.T.dot(S, out=self._P_full)
-        Px = self._Px
-        Px[:] = self._P_flat[self._pidx]
-        Px += self._lam_px
-        self._v.dot(S, out=self.f)
         return te, re
 
-    def _assemble_constraints(self, qs) -> None:
-        """Every VFI row (gradients, then W = G J per robot, one product each), the drift
-        compensation, the joint-limit and velocity bounds, the tightened l, u and A's data."""
-        cfg = self.config
-        m = self.m
+    def _assemble_constraints(self, qs) -> float:
+        """Every VFI row's gradients and w (the constraints'), then the kernel: P and f, W = G J
+        per robot, the drift compensation (``_compensate_drift``), the joint-limit and velocity
+        bounds, the tightened l, u and A's data. Returns the sum of everything the solver sees.
+
+        Bounds: max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), so a
+        joint already beyond a limit moves back no faster than its velocity limit; tightened by
+        the margin too, and a box narrower than 2 margin collapses to its middle."""
         kins = self.kins
         for c, wc, dc in self._rowviews:
             c.gradients(kins, wc, dc)
-        for i, G, Wi, slots in self._chain:
-            k = kins[i]
-            J = (k.J6 if slots[0] == "tip" else k.J6_shaft) if len(slots) == 1 else \
-                np.concatenate([k.J6 if sk == "tip" else k.J6_shaft for sk in slots])
-            np.matmul(G, J, out=Wi)
+        for i in self._shaft_copies:
+            self._Jb_shaft[i][:] = kins[i].J6_shaft
         np.concatenate(qs, out=self._qall)   # (one call, not one slice assignment per robot)
-        if cfg.drift_compensation and m:
-            self._compensate_drift()
-        # Joint-limit VFI rows and velocity limits, all robots at once:
-        # max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), and a joint
-        # already beyond a limit moves back no faster than its velocity limit.
-        # (np.clip costs several microseconds on small arrays; minimum/maximum pairs do not)
-        # (constants stacked to B's shape: broadcasting costs more than the arithmetic here)
-        B = self._B
-        np.subtract(self._JL, self._qall, out=B)
-        B *= self._jl_eta2
-        np.minimum(B, self._v_max2, out=B)
-        np.maximum(B, self._neg_v_max2, out=B)
-        self._Ax[:] = self._W_ext[self._aidx]
-        np.subtract(self.w, cfg.margin, out=self._u_rows)
-        # Tighten the bounds by the margin too; a box narrower than 2*margin collapses to its middle.
-        np.add(B, self._margin2, out=self._LU_bounds)
-        lb_t, ub_t = self._lb_t, self._ub_t
-        if _any(np.greater(lb_t, ub_t, out=self._crossed)):
-            mid = 0.5 * (self.lb + self.ub)
-            np.maximum(ub_t, mid, out=ub_t)
-            np.minimum(lb_t, mid, out=lb_t)
-        # this step's joints are the next step's previous ones (for the drift compensation)
-        self._q_prev, self._qall = self._qall, self._q_prev
+        return kernels.finish_step(*self._kargs)
 
     def _solve_with_fallback(self):
         """OSQP, or DAQP when ADMM stalls (and for a streak of cycles after that); or DAQP's
@@ -601,8 +585,9 @@ class TeleopQP:
         x = np.array(x, dtype=float)
         return x, int(flag), int(info.get("iterations", 0)), us
 
-    def _compensate_drift(self) -> None:
-        """Discrete-time correction of the VFI rows (see README, "Why the plain VFI leaks").
+    @staticmethod
+    def _compensate_drift() -> None:
+        """(Done by ``kernels.finish_step``.) Discrete-time correction of the VFI rows (see README, "Why the plain VFI leaks").
 
         Each row keeps the slack g >= 0 of its constraint (g = h - h_safe, or h_safe - h for a
         safe zone; h = d for planes, d**2 otherwise) through g_dot >= -eta_d g. A 1 ms step moves
@@ -614,36 +599,6 @@ class TeleopQP:
         It only ever tightens, is capped at DRIFT_CURVATURE_BOUND * |dq|^2 (a kink of a segment
         distance is not drift), and is skipped after a jump in q (re-enable).
         """
-        g, sigma, dt = self._slack, self._scale, self.config.dt
-        w = self.w
-        # first-order prediction of the next slack: g + sigma (dt w - W dq) - dt eta g
-        b_next = self._drift_b_next
-        np.multiply(sigma, w, out=b_next)
-        b_next *= dt
-        short = self._drift_tmp
-        np.multiply(g, self._one_minus_eta_dt, out=short)
-        b_next += short
-        if self._have_prev:
-            dq = self._dq
-            np.subtract(self._qall, self._q_prev, out=dq)
-            dq2 = float(dq @ dq)
-            if dq2 <= self._dq_jump2:
-                np.dot(self._drift_a, dq, out=short)
-                np.subtract(self._drift_b, short, out=short)
-                short -= g
-                # Second-order drift is at most curvature * |dq|^2; a larger shortfall is a kink of
-                # the distance (closest points switching on parallel shafts), not drift: cap it.
-                np.maximum(short, 0.0, out=short)
-                np.minimum(short, DRIFT_CURVATURE_BOUND * dq2, out=short)
-                # smooth distances only (see __init__), as a rate: / (sigma dt)
-                if not self._all_smooth:
-                    short *= self._drift_rows
-                short /= sigma
-                short *= self._inv_dt
-                w -= short
-        np.multiply(self._sigma_col, self.W, out=self._drift_a)
-        self._drift_b, self._drift_b_next = b_next, self._drift_b
-        self._have_prev = True
 
     def _solve(self):
         """Update the numeric data in place and solve; returns (x copy, status, iterations, us)."""
@@ -663,13 +618,7 @@ class TeleopQP:
 
     def _violation(self, x: np.ndarray) -> float:
         """Worst violation of W x <= w and lb <= x <= ub (0 if none)."""
-        zw, zu, zl = self._excess_parts   # of [W x - w, x - ub, lb - x]: one reduction
-        if self.m:
-            np.dot(self.W, x, out=zw)
-            zw -= self.w
-        np.subtract(x, self.ub, out=zu)
-        np.subtract(self.lb, x, out=zl)
-        return max(float(_max(self._excess)), 0.0)
+        return kernels.violation(self.W, self.w, x, self.lb, self.ub)
 
     def _certify(self, x: np.ndarray) -> float:
         """Largest s in [0, 1] with s*x feasible, where rows allow it (w >= 0 there)."""
