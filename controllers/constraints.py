@@ -26,6 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from . import geometry
+from .kernels import _jit
 
 RESTRICTED = "restricted"
 SAFE = "safe"
@@ -34,6 +35,9 @@ SAFE = "safe"
 ROW_SCALE_FLOOR = 1e-4
 # Right-hand side of a row that cannot bind this cycle (0 qdot <= this), in m/s.
 INACTIVE_ROW_BOUND = 1e3
+# The velocity (and angular velocity) of a feature on a robot, for the kernels: its motion is
+# in the robot's Jacobian, not in the residual zeta.
+_NO_VELOCITY, _NO_TWIST = (0.0,) * 3, (0.0,) * 6
 
 
 # --------------------------------------------------------------------------- features
@@ -211,8 +215,8 @@ class PointPlane(Constraint):
         if np.any(norms < 1e-12) or not np.all(np.isfinite(N)):
             raise ValueError(f"{name}: plane normals must be finite and non-zero")
         self.N = N / norms[:, None]
-        self.c = np.asarray(offsets, dtype=float).reshape(len(self.N))
         self.rows = len(self.N)
+        self.c = np.asarray(offsets, dtype=float).reshape(len(self.N))
         self.point = point
         self.robots = (point.robot,)
         self.frames = ((point.robot, point.frame),)
@@ -242,26 +246,49 @@ class PointPlane(Constraint):
         self._zeta = -np.einsum("ij,ij->i", self.N, self._plane_velocity)
         self._moving = bool(self._zeta.any())
 
+    @property
+    def c(self) -> np.ndarray:
+        """(k,) plane offsets, m (may be assigned between steps; kept as a float array)."""
+        return self._c
+
+    @c.setter
+    def c(self, offsets) -> None:
+        c = np.ascontiguousarray(offsets, dtype=float)
+        if c.shape != (self.rows,):
+            raise ValueError(f"{self.name}: {self.rows} plane offsets expected, got shape {c.shape}")
+        self._c = c
+
     def gradients(self, kins, w, dist):
-        self._N.dot(_point(kins, self.point), out=dist)
-        dist -= self.c
-        g = self._slack
-        if self.zone == RESTRICTED:
+        _plane_rows(self._N, self._c, _point(kins, self.point), self.d_safe, self.eta_d, self._zeta, self._moving,
+                    float(self.d_safe_rate), self.zone == RESTRICTED, dist, self._slack, w)
+
+
+def _plane_rows(N, c, p, d_safe, eta_d, zeta, moving, rate, restricted, dist, g, w):
+    """PointPlane's rows: the signed distances, the slack and w (the gradients are constant)."""
+    for r in range(N.shape[0]):
+        d = (N[r, 0] * p[0] + N[r, 1] * p[1] + N[r, 2] * p[2]) - c[r]
+        dist[r] = d
+        if restricted:
             # -n.J qdot <= eta_d (d - d_safe) + zeta - d_safe_dot
-            np.subtract(dist, self.d_safe, out=g)
-            np.multiply(g, self.eta_d, out=w)
-            if self._moving:
-                w += self._zeta
-            if self.d_safe_rate:
-                w -= self.d_safe_rate
+            g[r] = d - d_safe
+            wr = g[r] * eta_d
+            if moving:
+                wr += zeta[r]
+            if rate != 0.0:
+                wr -= rate
         else:
             # n.J qdot <= eta_d (d_safe - d) - zeta + d_safe_dot
-            np.subtract(self.d_safe, dist, out=g)
-            np.multiply(g, self.eta_d, out=w)
-            if self._moving:
-                w -= self._zeta
-            if self.d_safe_rate:
-                w += self.d_safe_rate
+            g[r] = d_safe - d
+            wr = g[r] * eta_d
+            if moving:
+                wr -= zeta[r]
+            if rate != 0.0:
+                wr += rate
+        w[r] = wr
+
+
+_plane_rows = _jit(_plane_rows, "void(float64[:, ::1], float64[::1], UniTuple(float64, 3), float64, float64, "
+                                "float64[::1], boolean, float64, boolean, float64[:], float64[:], float64[:])")
 
 
 # --------------------------------------------------------------------------- squared distances
@@ -311,41 +338,74 @@ class PointLine(Constraint):
             frames.append((line.robot, "shaft"))
         self.frames = tuple(frames)
 
+    def bind(self, cols, slack=None, scale=None, grads=None) -> None:
+        super().bind(cols, slack, scale, grads)
+        self._spare = np.zeros((2, 1, 6))   # the gradient blocks of features on no robot
+
     def gradients(self, kins, w, dist):
         robot_point = isinstance(self.point, RobotPoint)
         robot_line = isinstance(self.line, RobotShaft)
-        x = _point(kins, self.point) if robot_point else self.point.position.tolist()
+        x = _point(kins, self.point) if robot_point else tuple(self.point.position.tolist())
         if robot_line:
             k = kins[self.line.robot]
-            p, u = k.shaft_xyz, k.shaft_dir
+            p, u, twist = k.shaft_xyz, k.shaft_dir, _NO_TWIST
         else:
-            p, u = self.line.point.tolist(), self.line.direction.tolist()
-        # D = |w|^2, w = v - (v.u) u, v = x - p: dD/dx = 2w = -dD/dp, dD/du = -2 (v.u) w, and
-        # du/dt = omega x u, so the angular part of a robot line's gradient is u x dD/du
-        v0, v1, v2 = x[0] - p[0], x[1] - p[1], x[2] - p[2]
-        vu = v0 * u[0] + v1 * u[1] + v2 * u[2]
-        w0, w1, w2 = v0 - vu * u[0], v1 - vu * u[1], v2 - vu * u[2]
-        D = w0 * w0 + w1 * w1 + w2 * w2
-        d = geometry.sqrt_safe(D)
-        dist[0] = d
-        gx = (2.0 * w0, 2.0 * w1, 2.0 * w2)
-        gu = (-2.0 * vu * w0, -2.0 * vu * w1, -2.0 * vu * w2)
-        zeta = 0.0
-        if not robot_point:
-            vx = self.point.velocity.tolist()
-            zeta += gx[0] * vx[0] + gx[1] * vx[1] + gx[2] * vx[2]
-        if not robot_line:
-            vl, om = self.line.velocity.tolist(), self.line.omega.tolist()
-            du = _cross3(om, u)
-            zeta += -(gx[0] * vl[0] + gx[1] * vl[1] + gx[2] * vl[2]) + gu[0] * du[0] + gu[1] * du[1] + gu[2] * du[2]
-        c = self._scalar_row(D, self.d_safe * self.d_safe, zeta, _row_scale(d, self.d_safe), w)
-        f = 0
-        if robot_point:
-            self._grads[0][0] = (c * gx[0], c * gx[1], c * gx[2], 0.0, 0.0, 0.0)
-            f = 1
-        if robot_line:
-            a0, a1, a2 = _cross3(u, gu)
-            self._grads[f][0] = (-c * gx[0], -c * gx[1], -c * gx[2], c * a0, c * a1, c * a2)
+            p, u = tuple(self.line.point.tolist()), tuple(self.line.direction.tolist())
+            twist = (*self.line.velocity.tolist(), *self.line.omega.tolist())
+        vx = _NO_VELOCITY if robot_point else tuple(self.point.velocity.tolist())
+        gp = self._grads[0] if robot_point else self._spare[0]
+        gl = self._grads[1 if robot_point else 0] if robot_line else self._spare[1]
+        h_safe = self.d_safe * self.d_safe
+        _point_line_row(x, p, u, vx, twist, robot_point, robot_line, self.d_safe, h_safe, self.d_safe_rate_h(h_safe),
+                        self.eta_d, self.zone == RESTRICTED, w, self._slack, self._scale, dist, gp, gl)
+
+
+def _point_line_row(x, p, u, vx, twist, robot_point, robot_line, ds, h_safe, rate_h, eta_d, restricted,
+                    w, slack, scale, dist, gp, gl):
+    """PointLine's row: the gradient blocks of the point (``gp``) and of the line (``gl``), w,
+    slack, scale and the distance. ``vx``: the velocity of a point moving on its own; ``twist``:
+    (v, omega) of a line moving on its own (unused for robot features)."""
+    # D = |w|^2, w = v - (v.u) u, v = x - p: dD/dx = 2w = -dD/dp, dD/du = -2 (v.u) w, and
+    # du/dt = omega x u, so the angular part of a robot line's gradient is u x dD/du
+    v0, v1, v2 = x[0] - p[0], x[1] - p[1], x[2] - p[2]
+    vu = v0 * u[0] + v1 * u[1] + v2 * u[2]
+    w0, w1, w2 = v0 - vu * u[0], v1 - vu * u[1], v2 - vu * u[2]
+    D = w0 * w0 + w1 * w1 + w2 * w2
+    d = math.sqrt(D) if D > 0.0 else 0.0
+    dist[0] = d
+    gx0, gx1, gx2 = 2.0 * w0, 2.0 * w1, 2.0 * w2
+    gu0, gu1, gu2 = -2.0 * vu * w0, -2.0 * vu * w1, -2.0 * vu * w2
+    zeta = 0.0
+    if not robot_point:
+        zeta += gx0 * vx[0] + gx1 * vx[1] + gx2 * vx[2]
+    if not robot_line:
+        # du/dt = omega x u
+        du0 = twist[4] * u[2] - twist[5] * u[1]
+        du1 = twist[5] * u[0] - twist[3] * u[2]
+        du2 = twist[3] * u[1] - twist[4] * u[0]
+        zeta += -(gx0 * twist[0] + gx1 * twist[1] + gx2 * twist[2]) + gu0 * du0 + gu1 * du1 + gu2 * du2
+    # Constraint._scalar_row
+    sc = 2.0 * max(d, ds, ROW_SCALE_FLOOR)
+    zeta_safe = zeta - rate_h
+    scale[0] = sc
+    if restricted:
+        w[0] = (eta_d * (D - h_safe) + zeta_safe) / sc
+        slack[0] = D - h_safe
+        c = -1.0 / sc
+    else:
+        w[0] = (eta_d * (h_safe - D) - zeta_safe) / sc
+        slack[0] = h_safe - D
+        c = 1.0 / sc
+    gp[0, 0], gp[0, 1], gp[0, 2], gp[0, 3], gp[0, 4], gp[0, 5] = c * gx0, c * gx1, c * gx2, 0.0, 0.0, 0.0
+    # u x gu
+    a0, a1, a2 = u[1] * gu2 - u[2] * gu1, u[2] * gu0 - u[0] * gu2, u[0] * gu1 - u[1] * gu0
+    gl[0, 0], gl[0, 1], gl[0, 2], gl[0, 3], gl[0, 4], gl[0, 5] = -c * gx0, -c * gx1, -c * gx2, c * a0, c * a1, c * a2
+
+
+_point_line_row = _jit(_point_line_row, "void(UniTuple(float64, 3), UniTuple(float64, 3), UniTuple(float64, 3), "
+                                        "UniTuple(float64, 3), UniTuple(float64, 6), boolean, boolean, float64, "
+                                        "float64, float64, float64, boolean, float64[:], float64[:], float64[:], "
+                                        "float64[:], float64[:, :], float64[:, :])")
 
 
 def entry_sphere(name: str, robot: int, center, radius: float, eta_d: float = 1.0) -> PointLine:
@@ -389,72 +449,91 @@ class LineLine(Constraint):
         if isinstance(f, RobotShaft):
             k = kins[f.robot]
             return k.shaft_xyz, k.shaft_dir, -k.shaft_length, 0.0
-        return f.point.tolist(), f.direction.tolist(), f.lo, f.hi
+        return tuple(f.point.tolist()), tuple(f.direction.tolist()), float(f.lo), float(f.hi)
+
+    def bind(self, cols, slack=None, scale=None, grads=None) -> None:
+        super().bind(cols, slack, scale, grads)
+        self._branches = np.zeros((5, 3))
+        self._spare = np.zeros((2, 5, 6))   # the gradient blocks of segments on no robot
 
     def gradients(self, kins, w, dist):
         p1, u1, lo1, hi1 = self._line(kins, self.a)
         p2, u2, lo2, hi2 = self._line(kins, self.b)
         robot_a, robot_b = isinstance(self.a, RobotShaft), isinstance(self.b, RobotShaft)
-        branches = geometry.segment_branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2)
-        d = geometry.sqrt_safe(min(br[2] for br in branches))
-        dist[:] = d
-        ds = self.d_safe
-        h_safe = ds * ds
-        rate_h = self.d_safe_rate_h(h_safe)
-        ux, uy, uz = u1
-        vx, vy, vz = u2
-        rx, ry, rz = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
-        restricted = self.zone == RESTRICTED
-        moving = not (robot_a and robot_b)
-        if moving:
-            va, oa = (None, None) if robot_a else (self.a.velocity.tolist(), self.a.omega.tolist())
-            vb, ob = (None, None) if robot_b else (self.b.velocity.tolist(), self.b.omega.tolist())
-        ga, gb, ws, slack, scales = [], [], [], [], []
-        for s, t, D in branches:
-            if D == math.inf:  # no interior pair: a row that cannot bind
-                ga.append((0.0,) * 6)
-                gb.append((0.0,) * 6)
-                ws.append(INACTIVE_ROW_BOUND)
-                slack.append(INACTIVE_ROW_BOUND)
-                scales.append(1.0)
-                continue
-            gx = 2.0 * (rx + s * ux - t * vx)
-            gy = 2.0 * (ry + s * uy - t * vy)
-            gz = 2.0 * (rz + s * uz - t * vz)
-            scale = _row_scale(math.sqrt(D), ds)
-            sign = (-1.0 if restricted else 1.0) / scale
-            # dD = g.(dp1 + s du1) - g.(dp2 + t du2), du = omega x u: the angular part is s (u x g)
-            a = (sign * gx, sign * gy, sign * gz, sign * s * (uy * gz - uz * gy),
-                 sign * s * (uz * gx - ux * gz), sign * s * (ux * gy - uy * gx))
-            b = (-sign * gx, -sign * gy, -sign * gz, -sign * t * (vy * gz - vz * gy),
-                 -sign * t * (vz * gx - vx * gz), -sign * t * (vx * gy - vy * gx))
-            ga.append(a)
-            gb.append(b)
-            # rows are signed for the zone and divided by the scale: W = sign*g @ J, and the
-            # residual zeta of a segment moving on its own moves to the right-hand side as
-            # -(signed zeta)
-            z = 0.0
-            if moving:
-                if va is not None:
-                    z += a[0] * va[0] + a[1] * va[1] + a[2] * va[2] + a[3] * oa[0] + a[4] * oa[1] + a[5] * oa[2]
-                if vb is not None:
-                    z += b[0] * vb[0] + b[1] * vb[1] + b[2] * vb[2] + b[3] * ob[0] + b[4] * ob[1] + b[5] * ob[2]
-            scales.append(scale)
-            if restricted:
-                ws.append((self.eta_d * (D - h_safe) - rate_h) / scale - z)
-                slack.append(D - h_safe)
-            else:
-                ws.append((self.eta_d * (h_safe - D) + rate_h) / scale - z)
-                slack.append(h_safe - D)
-        w[:] = ws
-        self._slack[:] = slack
-        self._scale[:] = scales
-        f = 0
-        if robot_a:
-            self._grads[0][:] = ga
-            f = 1
-        if robot_b:
-            self._grads[f][:] = gb
+        twist_a = _NO_TWIST if robot_a else (*self.a.velocity.tolist(), *self.a.omega.tolist())
+        twist_b = _NO_TWIST if robot_b else (*self.b.velocity.tolist(), *self.b.omega.tolist())
+        ga = self._grads[0] if robot_a else self._spare[0]
+        gb = self._grads[1 if robot_a else 0] if robot_b else self._spare[1]
+        _line_line_rows(p1, u1, lo1, hi1, p2, u2, lo2, hi2, twist_a, twist_b, self.d_safe,
+                        self.d_safe_rate_h(self.d_safe * self.d_safe), self.eta_d, self.zone == RESTRICTED,
+                        self._branches, w, self._slack, self._scale, dist, ga, gb)
+
+
+
+
+def _line_line_rows(p1, u1, lo1, hi1, p2, u2, lo2, hi2, twist_a, twist_b, ds, rate_h, eta_d, restricted,
+                    br, w, slack, scale, dist, ga, gb):
+    """LineLine's five rows (see the class): each branch's gradient blocks for both segments
+    (``ga``, ``gb``: signed for the zone and divided by the row scale), w, slack and scale, and
+    the segment distance in ``dist``. ``twist_a``/``twist_b``: (v, omega) of a segment that
+    moves on its own (zero for a robot's shaft: its motion is in the Jacobian)."""
+    geometry.branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2, br)
+    D_min = br[0, 2]
+    for j in range(1, 5):
+        if br[j, 2] < D_min:
+            D_min = br[j, 2]
+    d = math.sqrt(D_min) if D_min > 0.0 else 0.0
+    for j in range(5):
+        dist[j] = d
+    h_safe = ds * ds
+    ux, uy, uz = u1
+    vx, vy, vz = u2
+    rx, ry, rz = p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2]
+    for j in range(5):
+        s, t, D = br[j, 0], br[j, 1], br[j, 2]
+        if D == math.inf:  # no interior pair: a row that cannot bind
+            for k in range(6):
+                ga[j, k] = 0.0
+                gb[j, k] = 0.0
+            w[j] = INACTIVE_ROW_BOUND
+            slack[j] = INACTIVE_ROW_BOUND
+            scale[j] = 1.0
+            continue
+        gx = 2.0 * (rx + s * ux - t * vx)
+        gy = 2.0 * (ry + s * uy - t * vy)
+        gz = 2.0 * (rz + s * uz - t * vz)
+        sc = 2.0 * max(math.sqrt(D), ds, ROW_SCALE_FLOOR)   # _row_scale
+        sign = (-1.0 if restricted else 1.0) / sc
+        # dD = g.(dp1 + s du1) - g.(dp2 + t du2), du = omega x u: the angular part is s (u x g)
+        ga[j, 0], ga[j, 1], ga[j, 2] = sign * gx, sign * gy, sign * gz
+        ga[j, 3] = sign * s * (uy * gz - uz * gy)
+        ga[j, 4] = sign * s * (uz * gx - ux * gz)
+        ga[j, 5] = sign * s * (ux * gy - uy * gx)
+        gb[j, 0], gb[j, 1], gb[j, 2] = -sign * gx, -sign * gy, -sign * gz
+        gb[j, 3] = -sign * t * (vy * gz - vz * gy)
+        gb[j, 4] = -sign * t * (vz * gx - vx * gz)
+        gb[j, 5] = -sign * t * (vx * gy - vy * gx)
+        # rows are signed for the zone and divided by the scale: W = sign*g @ J, and the residual
+        # zeta of a segment moving on its own moves to the right-hand side as -(signed zeta)
+        za = zb = 0.0
+        for k in range(6):
+            za += ga[j, k] * twist_a[k]
+            zb += gb[j, k] * twist_b[k]
+        z = za + zb
+        scale[j] = sc
+        if restricted:
+            w[j] = (eta_d * (D - h_safe) - rate_h) / sc - z
+            slack[j] = D - h_safe
+        else:
+            w[j] = (eta_d * (h_safe - D) + rate_h) / sc - z
+            slack[j] = h_safe - D
+
+
+_V3, _V6 = "UniTuple(float64, 3)", "UniTuple(float64, 6)"
+_line_line_rows = _jit(_line_line_rows, f"void({_V3}, {_V3}, float64, float64, {_V3}, {_V3}, float64, float64, "
+                                        f"{_V6}, {_V6}, float64, float64, float64, boolean, float64[:, ::1], "
+                                        "float64[::1], float64[::1], float64[::1], float64[::1], float64[:, :], "
+                                        "float64[:, :])")
 
 
 def shaft_shaft(name: str, robot_a: int, robot_b: int, d_safe: float, eta_d: float = 1.0) -> LineLine:

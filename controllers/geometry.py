@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from .kernels import _jit
+
 
 def point_plane(x: np.ndarray, n: np.ndarray, offset: float) -> float:
     """Signed distance of point x to the plane {y : n.y = offset} (n unit). Gradient wrt x is n."""
@@ -47,6 +49,8 @@ def _clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+_clamp = _jit(_clamp, "float64(float64, float64, float64)")
+
 # Below this |u1 x u2| (rad) two segments count as parallel and have no interior closest pair
 # (their distance is then attained at an end, see ``segment_branches``). The interior pair's
 # parameters are computed without cancellation (below), accurate to rounding at 1e-12 rad.
@@ -72,26 +76,26 @@ def segment_branches(p1, u1, lo1: float, hi1: float, p2, u2, lo2: float, hi2: fl
     other is the unique minimiser of a strictly convex function). Near parallel the closest pair
     jumps between the branches from one instant to the next, so a constraint that keeps *all*
     branches at d_safe holds there, where one linearised minimum does not.
-    Plain floats: cheaper than numpy on 3-vectors.
+    (The arithmetic is ``branches``, compiled; the constraint rows call it directly.)
     """
-    ax, ay, az = (p1.tolist() if hasattr(p1, "tolist") else p1)
-    ux, uy, uz = (u1.tolist() if hasattr(u1, "tolist") else u1)
-    bx, by, bz = (p2.tolist() if hasattr(p2, "tolist") else p2)
-    vx, vy, vz = (u2.tolist() if hasattr(u2, "tolist") else u2)
+    out = np.empty((5, 3))
+    branches(tuple(float(v) for v in p1), tuple(float(v) for v in u1), float(lo1), float(hi1),
+             tuple(float(v) for v in p2), tuple(float(v) for v in u2), float(lo2), float(hi2), out)
+    return [tuple(r) for r in out.tolist()]
+
+
+def _branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2, out):
+    """``segment_branches`` into ``out`` (5 x 3, rows (s, t, D)), for 3-tuples of floats."""
+    ax, ay, az = p1
+    ux, uy, uz = u1
+    bx, by, bz = p2
+    vx, vy, vz = u2
     rx, ry, rz = ax - bx, ay - by, az - bz
     b = ux * vx + uy * vy + uz * vz
     c = ux * rx + uy * ry + uz * rz
     f = vx * rx + vy * ry + vz * rz
-
-    def D(s: float, t: float) -> float:
-        dx = rx + s * ux - t * vx
-        dy = ry + s * uy - t * vy
-        dz = rz + s * uz - t * vz
-        return dx * dx + dy * dy + dz * dz
-
     a = ux * ux + uy * uy + uz * uz  # 1 up to rounding; kept so that (s, t) are exact minimisers
     e = vx * vx + vy * vy + vz * vz
-    out = []
     # Interior: n = u1 x u2 = u1 x (u2 - sg u1), and u2 - sg u1 is exact (Sterbenz) when u2 is
     # near +-u1, so |n|^2 = a e - b^2 = sin^2 is accurate even at 1e-12 rad, unlike 1 - b^2; and
     # e u1 - b u2 = u2 x n, so s = (b f - c e) / |n|^2 = -(u2 x n) . r / |n|^2 loses no digits
@@ -100,21 +104,32 @@ def segment_branches(p1, u1, lo1: float, hi1: float, p2, u2, lo2: float, hi2: fl
     dx, dy, dz = vx - sg * ux, vy - sg * uy, vz - sg * uz
     nx, ny, nz = uy * dz - uz * dy, uz * dx - ux * dz, ux * dy - uy * dx
     n2 = nx * nx + ny * ny + nz * nz
-    interior = (math.nan, math.nan, math.inf)
+    out[0, 0], out[0, 1], out[0, 2] = math.nan, math.nan, math.inf
     if n2 > INTERIOR_MIN_SIN * INTERIOR_MIN_SIN:
         wx, wy, wz = vy * nz - vz * ny, vz * nx - vx * nz, vx * ny - vy * nx
         s = -(wx * rx + wy * ry + wz * rz) / n2
         t = (f + b * s) / e
         if lo1 < s < hi1 and lo2 < t < hi2:
-            interior = (s, t, D(s, t))
-    out.append(interior)
-    for s in (lo1, hi1):
+            out[0, 0], out[0, 1], out[0, 2] = s, t, _sq(rx + s * ux - t * vx, ry + s * uy - t * vy, rz + s * uz - t * vz)
+    for j in range(2):
+        s = lo1 if j == 0 else hi1
         t = _clamp((f + b * s) / e, lo2, hi2)
-        out.append((s, t, D(s, t)))
-    for t in (lo2, hi2):
+        out[1 + j, 0], out[1 + j, 1] = s, t
+        out[1 + j, 2] = _sq(rx + s * ux - t * vx, ry + s * uy - t * vy, rz + s * uz - t * vz)
+    for j in range(2):
+        t = lo2 if j == 0 else hi2
         s = _clamp((b * t - c) / a, lo1, hi1)
-        out.append((s, t, D(s, t)))
-    return out
+        out[3 + j, 0], out[3 + j, 1] = s, t
+        out[3 + j, 2] = _sq(rx + s * ux - t * vx, ry + s * uy - t * vy, rz + s * uz - t * vz)
+
+
+def _sq(dx: float, dy: float, dz: float) -> float:
+    return dx * dx + dy * dy + dz * dz
+
+
+_sq = _jit(_sq, "float64(float64, float64, float64)")
+V3 = "UniTuple(float64, 3)"
+branches = _jit(_branches, f"void({V3}, {V3}, float64, float64, {V3}, {V3}, float64, float64, float64[:, ::1])")
 
 
 def segment_params(p1: np.ndarray, u1: np.ndarray, lo1: float, hi1: float,
