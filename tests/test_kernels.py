@@ -11,7 +11,9 @@ import os
 import numpy as np
 import pytest
 
-from controllers import kernels
+import numba
+
+from controllers import constraints, geometry, kernels
 from sim_backends.scenes import dvrk_scene, infant_scene
 
 JIT = kernels.numba is not None and os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
@@ -55,7 +57,11 @@ def test_one_signature_each_compiled_at_import_and_no_other_type_accepted():
         t0, r0 = sc.home_targets()
         for _ in range(5):
             assert qp.step(sc.q0, t0, r0).ok
-    assert len(kernels.finish_step.signatures) == 1 and len(kernels.violation.signatures) == 1
+    compiled = [getattr(mod, name) for mod in (kernels, geometry, constraints) for name in dir(mod)
+                if isinstance(getattr(mod, name), numba.core.registry.CPUDispatcher)]
+    assert {f.py_func.__name__ for f in compiled} >= {"_finish_step", "_violation", "_min", "_max", "_branches",
+                                                      "_line_line_rows", "_plane_rows", "_point_line_row"}
+    assert all(len(f.signatures) == 1 for f in compiled), {f.py_func.__name__: f.signatures for f in compiled}
     W = np.zeros((3, 4))
     with pytest.raises(TypeError):
         kernels.violation(W[:, ::2], np.zeros(3), np.zeros(2), np.zeros(2), np.zeros(2))
