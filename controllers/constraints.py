@@ -127,7 +127,7 @@ class Constraint:
         self.name = name
         self.zone = zone
         self.d_safe = float(d_safe)
-        self.d_safe_rate = 0.0
+        self._d_safe_rate = 0.0
         self.eta_d = float(eta_d)
         self.names = [name]
         self.cols: list[slice] = []
@@ -183,6 +183,18 @@ class Constraint:
         w[0] = (self.eta_d * (h_safe - h) - zeta_safe) / scale
         self._slack[0] = h_safe - h
         return 1.0 / scale
+
+    @property
+    def d_safe_rate(self) -> float:
+        """d(d_safe)/dt, m/s (a safe zone that grows or a restricted one that shrinks; 0 default)."""
+        return self._d_safe_rate
+
+    @d_safe_rate.setter
+    def d_safe_rate(self, rate) -> None:
+        r = np.asarray(rate, dtype=float)
+        if r.size != 1:
+            raise ValueError(f"{self.name}: d_safe_rate must be one number, got shape {r.shape}")
+        self._d_safe_rate = float(r.reshape(()))   # (a NaN stays a NaN: the step refuses it)
 
     def d_safe_rate_h(self, h_safe: float) -> float:
         return 0.0 if self.d_safe_rate == 0.0 else 2.0 * self.d_safe * self.d_safe_rate
@@ -260,7 +272,7 @@ class PointPlane(Constraint):
 
     def gradients(self, kins, w, dist):
         _plane_rows(self._N, self._c, _point(kins, self.point), self.d_safe, self.eta_d, self._zeta, self._moving,
-                    float(self.d_safe_rate), self.zone == RESTRICTED, dist, self._slack, w)
+                    self._d_safe_rate, self.zone == RESTRICTED, dist, self._slack, w)
 
 
 def _plane_rows(N, c, p, d_safe, eta_d, zeta, moving, rate, restricted, dist, g, w):
@@ -464,20 +476,22 @@ class LineLine(Constraint):
         twist_b = _NO_TWIST if robot_b else (*self.b.velocity.tolist(), *self.b.omega.tolist())
         ga = self._grads[0] if robot_a else self._spare[0]
         gb = self._grads[1 if robot_a else 0] if robot_b else self._spare[1]
-        _line_line_rows(p1, u1, lo1, hi1, p2, u2, lo2, hi2, twist_a, twist_b, self.d_safe,
-                        self.d_safe_rate_h(self.d_safe * self.d_safe), self.eta_d, self.zone == RESTRICTED,
-                        self._branches, w, self._slack, self._scale, dist, ga, gb)
+        # (two calls, not one: a compiled function calling geometry's would keep a stale copy of
+        # it in numba's cache when only geometry.py changes, see kernels._jit)
+        geometry.branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2, self._branches)
+        _line_line_rows(p1, u1, p2, u2, twist_a, twist_b, self.d_safe, self.d_safe_rate_h(self.d_safe * self.d_safe),
+                        self.eta_d, self.zone == RESTRICTED, self._branches, w, self._slack, self._scale, dist, ga, gb)
 
 
 
 
-def _line_line_rows(p1, u1, lo1, hi1, p2, u2, lo2, hi2, twist_a, twist_b, ds, rate_h, eta_d, restricted,
-                    br, w, slack, scale, dist, ga, gb):
+def _line_line_rows(p1, u1, p2, u2, twist_a, twist_b, ds, rate_h, eta_d, restricted, br, w, slack, scale, dist,
+                    ga, gb):
     """LineLine's five rows (see the class): each branch's gradient blocks for both segments
     (``ga``, ``gb``: signed for the zone and divided by the row scale), w, slack and scale, and
     the segment distance in ``dist``. ``twist_a``/``twist_b``: (v, omega) of a segment that
-    moves on its own (zero for a robot's shaft: its motion is in the Jacobian)."""
-    geometry.branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2, br)
+    moves on its own (zero for a robot's shaft: its motion is in the Jacobian); ``br``: the
+    segment branches (``geometry.branches``) of p1 + s u1 and p2 + t u2."""
     D_min = br[0, 2]
     for j in range(1, 5):
         if br[j, 2] < D_min:
@@ -530,7 +544,7 @@ def _line_line_rows(p1, u1, lo1, hi1, p2, u2, lo2, hi2, twist_a, twist_b, ds, ra
 
 
 _V3, _V6 = "UniTuple(float64, 3)", "UniTuple(float64, 6)"
-_line_line_rows = _jit(_line_line_rows, f"void({_V3}, {_V3}, float64, float64, {_V3}, {_V3}, float64, float64, "
+_line_line_rows = _jit(_line_line_rows, f"void({_V3}, {_V3}, {_V3}, {_V3}, "
                                         f"{_V6}, {_V6}, float64, float64, float64, boolean, float64[:, ::1], "
                                         "float64[::1], float64[::1], float64[::1], float64[::1], float64[:, :], "
                                         "float64[:, :])")

@@ -5,14 +5,15 @@ arrays, one call per step, instead of some forty numpy calls on arrays of 6 to 2
 ``finish_step`` turns what the Python side wrote (each robot's Jacobians, the objective's
 right-hand side v, every constraint's gradient blocks G and w) into the solver's data: P and f,
 W = G J per robot, the drift compensation, the joint-limit and velocity bounds, A's data, l and u,
-and returns the sum of everything the solver sees (finite exactly when all of it is).
+and returns the sum of everything the solver sees and of v (finite exactly when all of it is).
 ``violation`` is the certification's worst excess. ``controllers/qp.py`` documents what each
 quantity means; ``tests/test_qp_spec.py`` holds the plain reference assembly these must equal.
 
 The arithmetic is IEEE (no fastmath) and NaN propagates as in numpy's ``minimum``/``maximum``
 (``_min``, ``_max``): a NaN anywhere in the inputs reaches the returned sum, never a clamp that
-would hide it. With ``NUMBA_DISABLE_JIT=1`` (``make mutate``) or without numba the same functions
-run as plain Python: the same results, a thousand times slower.
+would hide it. With ``NUMBA_DISABLE_JIT=1`` (``make mutate``) the same functions
+run as plain Python: the same results, about 15x slower per step (``COMPILED`` is then False, and
+the import warns, on stderr).
 
 Compilation: at import, for one signature each (C-contiguous float64 and int64 arrays), or loaded
 from numba's on-disk cache (``cache=True``: ``__pycache__`` next to this file, or
@@ -22,24 +23,56 @@ kernels once at set-up on its own arrays, so an array of another type fails ther
 from __future__ import annotations
 
 import os
+import warnings
 
-try:  # a hard dependency; the import guard only keeps `import controllers` working without it
-    import numba
-except ImportError:  # pragma: no cover
+
+def _disabled_by_env() -> bool:
+    """NUMBA_DISABLE_JIT as numba reads it (an integer; unset or 0: compiled)."""
+    value = os.environ.get("NUMBA_DISABLE_JIT", "").strip()
+    try:
+        return bool(int(value)) if value else False
+    except ValueError:
+        return True   # numba itself refuses such a value; here it means what it says: not compiled
+
+
+# The kernels are compiled unless NUMBA_DISABLE_JIT asks otherwise (``make mutate``). numba is a
+# hard dependency: without it the control step would run as plain Python, about 15x slower than
+# the 1 ms period, so a numba that does not import is an error here, naming why, not a slow loop.
+COMPILED = not _disabled_by_env()
+if COMPILED:
+    try:
+        import numba
+    except Exception as exc:   # ImportError, or a numba/numpy/llvmlite mismatch raising anything
+        raise ImportError(f"controllers.kernels: numba does not import ({type(exc).__name__}: {exc}); the "
+                          "control step needs it (reinstall from requirements.lock), or set "
+                          "NUMBA_DISABLE_JIT=1 to run it as plain Python (tests only: far too slow "
+                          "for the loop)") from exc
+else:
     numba = None
+    warnings.warn("controllers.kernels: NUMBA_DISABLE_JIT is set, the control step runs as plain Python, far "
+                  "slower than a 1 kHz loop needs (for tests and mutation runs only)", RuntimeWarning, stacklevel=2)
 
 
 def _jit(fn, signature: str):
     """``fn`` compiled for exactly ``signature`` (at import, or loaded from numba's cache), so
     that nothing is ever compiled later, in the loop: other argument types are a TypeError.
-    ``fn`` itself without numba or with ``NUMBA_DISABLE_JIT=1``."""
-    if numba is None or os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+    ``fn`` itself with ``NUMBA_DISABLE_JIT`` set (``COMPILED`` False).
+
+    A cache entry that cannot be used (no writable cache directory; a file truncated by a power
+    cut or a full disk) never stops the import: the function is then compiled without the cache
+    (about 2 s for all of them), with a warning naming the cause. Keep every compiled function
+    that calls another compiled function in the same file as its callee: numba's cache checks
+    only the caller's own file, so a change to a callee elsewhere would not reach it."""
+    if not COMPILED:
         return fn
     # error_model="numpy": a division by zero gives inf or NaN (as numpy), never an exception
     opts = dict(nogil=True, error_model="numpy")
     try:
         return numba.njit(signature, cache=True, **opts)(fn)
-    except RuntimeError:   # no writable cache directory (see the README): compiled each start
+    except Exception as exc:
+        if not isinstance(exc, RuntimeError):   # RuntimeError: no cache directory (said in the README)
+            warnings.warn(f"numba's cache for {fn.__module__}.{fn.__name__} is unusable ({type(exc).__name__}: "
+                          f"{exc}); compiled without it", RuntimeWarning, stacklevel=2)
         return numba.njit(signature, **opts)(fn)
 
 
@@ -157,6 +190,9 @@ def _finish_step(Jb, c6, col0, v, S, P_full, prow, pcol, Px, lam_px, f,
     total = 0.0
     for j in range(arena.shape[0]):
         total += arena[j]
+    # and v itself: a robot without joints has no column of f its targets could reach
+    for j in range(v.shape[0]):
+        total += v[j]
     return total
 
 

@@ -7,6 +7,11 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -14,9 +19,12 @@ import pytest
 import numba
 
 from controllers import constraints, geometry, kernels
-from sim_backends.scenes import dvrk_scene, infant_scene
+from controllers import constraints as C
+from controllers.kinematics import RobotKinematics
+from controllers.qp import QPConfig, TeleopQP
+from sim_backends.scenes import dvrk_scene, infant_scene, yaw_base
 
-JIT = kernels.numba is not None and os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
+JIT = kernels.COMPILED
 VALUES = [-math.inf, -2.5, -0.0, 0.0, 1e-300, 3.0, math.inf, math.nan]
 
 
@@ -100,3 +108,128 @@ def test_the_plain_python_kernel_gives_the_compiled_kernels_numbers():
         x = res[0]
         assert kernels._violation(qp.W, qp.w, x, qp.lb, qp.ub) == pytest.approx(qp._violation(x), rel=1e-15, abs=1e-18)
         qs = [q + qp.config.dt * x[s] for q, s in zip(qs, qp.cols)]
+
+
+# ----------------------------------------------------------------------------- review hR4 (2026-12-18)
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _python(code: str, cwd, **env) -> subprocess.CompletedProcess:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=cwd, env={**clean, **env},
+                          capture_output=True, text=True, timeout=300)
+
+
+class _NoJoints:
+    """A robot with no joints (a fixed holder), duck-typed RobotKinematics."""
+
+    def __init__(self, tip):
+        self.name, self.n = "fixed", 0
+        self.q_min = self.q_max = self.v_max = np.zeros(0)
+        self.J6 = self.J6_shaft = np.zeros((6, 0))
+        self.tip_xyz, self.quat = tuple(float(v) for v in tip), (1.0, 0.0, 0.0, 0.0)
+        self.shaft_xyz, self.shaft_dir, self.shaft_length, self.shared_frame = self.tip_xyz, (0.0, 0.0, 1.0), 0.1, True
+        self.t, self.r = np.array(self.tip_xyz), np.array(self.quat)
+
+    def update(self, q):
+        pass
+
+
+def test_a_nan_target_of_a_robot_without_joints_is_refused():
+    """Its targets reach no column of f (the old f = v S over all robots carried a NaN from any
+    of them): the kernel's sum includes v, so the step is non_finite_input, qdot 0."""
+    arm = RobotKinematics("arm", "infant_arm", yaw_base([0.4, 0.0, 0.0], np.pi))
+    q = np.array([0.358, 1.009, 1.951, -1.984, 1.627, -0.033, -0.449])
+    arm.update(q)
+    kins = [arm, _NoJoints(arm.t + [0.0, 0.05, 0.0])]
+    qp = TeleopQP(kins, [C.PointPoint("tips", C.RobotPoint(0), C.RobotPoint(1), d_safe=0.01), C.JointLimits("jl", 0)],
+                  QPConfig(weights=[0.5, 0.5], lambdas=[[0.01] * 7, []], eta=10.0))
+    qs = [q, np.zeros(0)]
+    t0, r0 = [k.t.copy() for k in kins], [np.array(k.r) for k in kins]
+    assert qp.step(qs, t0, r0).ok
+    for bad in (math.nan, math.inf):
+        td = [t0[0], t0[1] + [bad, 0.0, 0.0]]
+        res = qp.step(qs, td, r0)
+        assert not res.ok and res.status == "non_finite_input" and not res.qdot.any(), res.status
+    rd = [r0[0], np.array([math.nan, 0.0, 0.0, 1.0])]
+    assert qp.step(qs, t0, rd).status == "non_finite_input"
+
+
+def test_d_safe_rate_is_one_number_or_a_clear_error():
+    """A one-element array is that number (the step never raises); anything else is an error at
+    assignment, naming the constraint."""
+    plane = C.PointPlane("ceiling", C.RobotPoint(0), [[0.0, 0.0, 1.0]], [0.1])
+    plane.d_safe_rate = np.array([0.001])
+    assert plane.d_safe_rate == 0.001 and isinstance(plane.d_safe_rate, float)
+    with pytest.raises(ValueError, match="ceiling: d_safe_rate must be one number"):
+        plane.d_safe_rate = [0.001, 0.002]
+    sc = infant_scene()
+    qp = sc.make_qp()
+    t0, r0 = sc.home_targets()
+    for c in qp.constraints:
+        c.d_safe_rate = np.array([1e-4])
+    assert qp.step(sc.q0, t0, r0).ok
+
+
+@pytest.mark.skipif(not JIT, reason="numba's JIT is off here")
+def test_a_truncated_cache_file_recompiles_with_a_warning(tmp_path):
+    """A cache entry cut short (a power cut, a full disk) must not stop the import (the service
+    would not start until someone deleted the cache): compiled without it, with a warning."""
+    cache = tmp_path / "numba"
+    code = "import controllers.kernels, controllers.constraints; print('ok')"
+    first = _python(code, REPO, NUMBA_CACHE_DIR=str(cache))
+    assert first.returncode == 0, first.stderr
+    files = list(cache.rglob("*.nbc"))
+    assert files
+    for f in files:
+        f.write_bytes(b"")
+    again = _python(code, REPO, NUMBA_CACHE_DIR=str(cache))
+    assert again.returncode == 0 and again.stdout.strip() == "ok", again.stderr[-800:]
+    assert "cache for controllers." in again.stderr and "compiled without it" in again.stderr, again.stderr[-800:]
+
+
+@pytest.mark.skipif(not JIT, reason="numba's JIT is off here")
+def test_a_change_to_geometry_reaches_the_shaft_shaft_rows(tmp_path):
+    """numba's cache checks only a compiled function's own file: a change to geometry.py alone
+    must still reach the LineLine rows (they take geometry's branches as data, not by a compiled
+    call into geometry)."""
+    src = tmp_path / "src"
+    shutil.copytree(REPO / "controllers", src / "controllers", ignore=shutil.ignore_patterns("__pycache__"))
+    probe = """
+        import numpy as np
+        from controllers import constraints as C
+        c = C.shaft_shaft("ss", 0, 1, d_safe=0.01)
+        c.a, c.b = (C.WorldLine([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], -1.0, 1.0),
+                    C.WorldLine([0.0, 0.1, 0.0], [0.0, 0.0, 1.0], -1.0, 1.0))
+        c.robots, c.frames = (), ()
+        c.bind([])
+        w, dist = np.zeros(5), np.zeros(5)
+        c.gradients([], w, dist)
+        print(dist[0])
+    """
+    env = dict(NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    before = _python(probe, src, **env)
+    assert before.returncode == 0, before.stderr
+    geo = src / "controllers" / "geometry.py"
+    text = geo.read_text()
+    old = "    return dx * dx + dy * dy + dz * dz\n"
+    assert text.count(old) == 1
+    geo.write_text(text.replace(old, "    return 4.0 * (dx * dx + dy * dy + dz * dz)\n"))   # distances doubled
+    after = _python(probe, src, **env)
+    assert after.returncode == 0, after.stderr
+    assert float(after.stdout) == pytest.approx(2.0 * float(before.stdout), rel=1e-12), (before.stdout, after.stdout)
+
+
+def test_a_numba_that_does_not_import_is_an_error_naming_it(tmp_path):
+    """Not plain-Python kernels without a word (a step of about 1 ms, an overrun storm at the
+    first enable): the import fails and says why and what to do."""
+    shadow = tmp_path / "shadow" / "numba"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text("raise ImportError('Numba needs NumPy 2.3 or less; got NumPy 2.4.')\n")
+    r = _python("import controllers.kernels", REPO, PYTHONPATH=str(tmp_path / "shadow"))
+    assert r.returncode != 0
+    assert "controllers.kernels: numba does not import (ImportError: Numba needs NumPy 2.3 or less" in r.stderr
+    assert "NUMBA_DISABLE_JIT=1" in r.stderr
+    r = _python("import controllers.kernels as k; print(k.COMPILED)", REPO, PYTHONPATH=str(tmp_path / "shadow"),
+                NUMBA_DISABLE_JIT="1")
+    assert r.returncode == 0 and r.stdout.strip() == "False" and "plain Python" in r.stderr, r.stderr
