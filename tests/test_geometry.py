@@ -148,3 +148,38 @@ def test_parallel_overlap_gives_an_end_of_the_overlap():
 def test_point_plane():
     n = np.array([0.0, 0.0, 1.0])
     assert G.point_plane(np.array([0.1, 0.2, 0.05]), n, 0.02) == pytest.approx(0.03)
+
+
+def test_every_segment_branch_stays_in_both_ranges_and_minimises_over_its_own():
+    """Each of the five branches of ``segment_branches`` with ranges of different lengths and
+    offsets (a shaft [-L, 0] against a world segment [lo, hi], or any two): s in [lo1, hi1], t in
+    [lo2, hi2], D = |p1 + s u1 - p2 - t u2|^2, and an end branch's free parameter minimises D over
+    its own range (a dense grid, independent of the closed form); the interior pair, when there
+    is one, is interior to both."""
+    rng = np.random.default_rng(11)
+    grid = np.linspace(0.0, 1.0, 2001)
+    for _ in range(300):
+        p1, p2 = rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.05
+        u1, u2 = rng.normal(size=3), rng.normal(size=3)
+        u1, u2 = u1 / np.linalg.norm(u1), u2 / np.linalg.norm(u2)
+        lo1, lo2 = -rng.random() * 0.2, -rng.random() * 0.1
+        hi1, hi2 = lo1 + rng.random() * 0.2 + 1e-3, lo2 + rng.random() * 0.3 + 1e-3
+
+        def D(s, t):
+            d = p1 + np.multiply.outer(s, u1) - p2 - np.multiply.outer(t, u2)
+            return np.sum(d * d, axis=-1)
+
+        br = G.segment_branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2)
+        for j, (s, t, d2) in enumerate(br):
+            if j == 0 and d2 == np.inf:
+                continue
+            if j == 0:
+                assert lo1 < s < hi1 and lo2 < t < hi2
+            assert lo1 <= s <= hi1 and lo2 <= t <= hi2, (j, s, t, (lo1, hi1, lo2, hi2))
+            assert d2 == pytest.approx(float(D(s, t)), rel=1e-12, abs=1e-18)
+            if j in (1, 2):
+                assert s == (lo1 if j == 1 else hi1)
+                assert d2 <= D(s, lo2 + (hi2 - lo2) * grid).min() + 1e-15
+            elif j in (3, 4):
+                assert t == (lo2 if j == 3 else hi2)
+                assert d2 <= D(lo1 + (hi1 - lo1) * grid, t).min() + 1e-15
