@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from . import geometry
-from .kernels import _jit
+from .jit import jit as _jit
 
 RESTRICTED = "restricted"
 SAFE = "safe"
@@ -477,7 +477,7 @@ class LineLine(Constraint):
         ga = self._grads[0] if robot_a else self._spare[0]
         gb = self._grads[1 if robot_a else 0] if robot_b else self._spare[1]
         # (two calls, not one: a compiled function calling geometry's would keep a stale copy of
-        # it in numba's cache when only geometry.py changes, see kernels._jit)
+        # it in numba's cache when only geometry.py changes, see jit.jit)
         geometry.branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2, self._branches)
         _line_line_rows(p1, u1, p2, u2, twist_a, twist_b, self.d_safe, self.d_safe_rate_h(self.d_safe * self.d_safe),
                         self.eta_d, self.zone == RESTRICTED, self._branches, w, self._slack, self._scale, dist, ga, gb)

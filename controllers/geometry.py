@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .kernels import _jit
+from .jit import jit as _jit
 
 
 def point_plane(x: np.ndarray, n: np.ndarray, offset: float) -> float:
