@@ -174,7 +174,7 @@ class Constraint:
     def _scalar_row(self, h: float, h_safe: float, zeta: float, scale: float, w: np.ndarray) -> float:
         """w, slack and scale of a one-row constraint; returns the factor (-1/scale restricted,
         1/scale safe) that turns the row's unscaled gradient dh into its G rows."""
-        zeta_safe = zeta - self.d_safe_rate_h(h_safe)
+        zeta_safe = zeta - self.d_safe_rate_h()
         self._scale[0] = scale
         if self.zone == RESTRICTED:
             w[0] = (self.eta_d * (h - h_safe) + zeta_safe) / scale
@@ -196,7 +196,8 @@ class Constraint:
             raise ValueError(f"{self.name}: d_safe_rate must be one number, got shape {r.shape}")
         self._d_safe_rate = float(r.reshape(()))   # (a NaN stays a NaN: the step refuses it)
 
-    def d_safe_rate_h(self, h_safe: float) -> float:
+    def d_safe_rate_h(self) -> float:
+        """d(h_safe)/dt for a squared-distance row: 2 d_safe d(d_safe)/dt."""
         return 0.0 if self.d_safe_rate == 0.0 else 2.0 * self.d_safe * self.d_safe_rate
 
 
@@ -368,7 +369,7 @@ class PointLine(Constraint):
         gp = self._grads[0] if robot_point else self._spare[0]
         gl = self._grads[1 if robot_point else 0] if robot_line else self._spare[1]
         h_safe = self.d_safe * self.d_safe
-        _point_line_row(x, p, u, vx, twist, robot_point, robot_line, self.d_safe, h_safe, self.d_safe_rate_h(h_safe),
+        _point_line_row(x, p, u, vx, twist, robot_point, robot_line, self.d_safe, h_safe, self.d_safe_rate_h(),
                         self.eta_d, self.zone == RESTRICTED, w, self._slack, self._scale, dist, gp, gl)
 
 
@@ -479,7 +480,7 @@ class LineLine(Constraint):
         # (two calls, not one: a compiled function calling geometry's would keep a stale copy of
         # it in numba's cache when only geometry.py changes, see jit.jit)
         geometry.branches(p1, u1, lo1, hi1, p2, u2, lo2, hi2, self._branches)
-        _line_line_rows(p1, u1, p2, u2, twist_a, twist_b, self.d_safe, self.d_safe_rate_h(self.d_safe * self.d_safe),
+        _line_line_rows(p1, u1, p2, u2, twist_a, twist_b, self.d_safe, self.d_safe_rate_h(),
                         self.eta_d, self.zone == RESTRICTED, self._branches, w, self._slack, self._scale, dist, ga, gb)
 
 
