@@ -101,3 +101,10 @@ def test_a_step_that_just_reaches_the_edge_of_the_range_is_exactly_the_edge(lo, 
     dt = abs(edge - start)                     # rate 1: the limit is exactly the distance left
     assert j.step(gripper, start, dt) == edge
     assert lo <= j.setpoint <= hi
+
+
+def test_a_bad_range_or_rate_is_an_error_that_says_which_and_what_it_got():
+    with pytest.raises(ValueError, match=r"^jaw range: expected finite lo < hi, got \[1\.0, 0\.5\]$"):
+        JawFollower(1.0, 0.5, 1.0)
+    with pytest.raises(ValueError, match=r"^jaw rate: expected a positive finite rad/s, got -2\.0$"):
+        JawFollower(-0.2, 1.2, -2.0)
