@@ -388,9 +388,7 @@ def _point_line_row(x, p, u, vx, twist, robot_point, robot_line, ds, h_safe, rat
     dist[0] = d
     gx0, gx1, gx2 = 2.0 * w0, 2.0 * w1, 2.0 * w2
     gu0, gu1, gu2 = -2.0 * vu * w0, -2.0 * vu * w1, -2.0 * vu * w2
-    zeta = 0.0
-    if not robot_point:
-        zeta += gx0 * vx[0] + gx1 * vx[1] + gx2 * vx[2]
+    zeta = 0.0 if robot_point else gx0 * vx[0] + gx1 * vx[1] + gx2 * vx[2]
     if not robot_line:
         # du/dt = omega x u
         du0 = twist[4] * u[2] - twist[5] * u[1]
@@ -409,7 +407,7 @@ def _point_line_row(x, p, u, vx, twist, robot_point, robot_line, ds, h_safe, rat
         w[0] = (eta_d * (h_safe - D) - zeta_safe) / sc
         slack[0] = h_safe - D
         c = 1.0 / sc
-    gp[0, 0], gp[0, 1], gp[0, 2], gp[0, 3], gp[0, 4], gp[0, 5] = c * gx0, c * gx1, c * gx2, 0.0, 0.0, 0.0
+    gp[0, 0], gp[0, 1], gp[0, 2] = c * gx0, c * gx1, c * gx2   # (its angular part stays 0 from bind)
     # u x gu
     a0, a1, a2 = u[1] * gu2 - u[2] * gu1, u[2] * gu0 - u[0] * gu2, u[0] * gu1 - u[1] * gu0
     gl[0, 0], gl[0, 1], gl[0, 2], gl[0, 3], gl[0, 4], gl[0, 5] = -c * gx0, -c * gx1, -c * gx2, c * a0, c * a1, c * a2
