@@ -233,3 +233,16 @@ def test_a_numba_that_does_not_import_is_an_error_naming_it(tmp_path):
     r = _python("import controllers.kernels as k; print(k.COMPILED)", REPO, PYTHONPATH=str(tmp_path / "shadow"),
                 NUMBA_DISABLE_JIT="1")
     assert r.returncode == 0 and r.stdout.strip() == "False" and "plain Python" in r.stderr, r.stderr
+
+
+def test_segments_that_touch_report_distance_zero_and_a_violated_row():
+    """Crossing segments (squared distance exactly 0): the distance reported is 0, not a
+    placeholder (the start-in-fixture check and the summaries read it), and every live row's
+    slack is -d_safe^2."""
+    c = C.LineLine("cross", C.WorldLine([0.0, 0.0, 0.0], [1.0, 0.0, 0.0]), C.WorldLine([0.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+                   d_safe=0.01)
+    c.bind([])
+    w, dist = np.zeros(5), np.full(5, np.nan)
+    c.gradients([], w, dist)
+    assert dist.tolist() == [0.0] * 5
+    assert c.slack[0] == -1e-4
