@@ -183,3 +183,14 @@ def test_every_segment_branch_stays_in_both_ranges_and_minimises_over_its_own():
             elif j in (3, 4):
                 assert t == (lo2 if j == 3 else hi2)
                 assert d2 <= D(lo1 + (hi1 - lo1) * grid, t).min() + 1e-15
+
+
+def test_no_interior_pair_is_nan_nan_inf_whatever_the_buffer_held():
+    """Parallel segments have no interior pair: branch 0 is (nan, nan, inf) as documented, also
+    when the output buffer held numbers from an earlier call (the rows reuse theirs)."""
+    out = np.full((5, 3), 7.0)
+    G.branches((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), -1.0, 1.0, (0.0, 0.1, 0.0), (1.0, 0.0, 0.0), -1.0, 1.0, out)
+    assert np.isnan(out[0, 0]) and np.isnan(out[0, 1]) and out[0, 2] == np.inf
+    s, t, d2 = G.segment_branches(np.zeros(3), np.array([1.0, 0, 0]), -1.0, 1.0, np.array([0, 0.1, 0]),
+                                  np.array([1.0, 0, 0]), -1.0, 1.0)[0]
+    assert np.isnan(s) and np.isnan(t) and d2 == np.inf
