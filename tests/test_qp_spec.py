@@ -375,8 +375,24 @@ def mixed_scene() -> Scene:
     return Scene("mixed", kins, cons, cfg, q0)
 
 
+def one_row_scene() -> Scene:
+    """A PSM with no VFI row at all, then an infant arm with exactly one (a floor under its tip)
+    and joint limits: a robot without rows before one with rows, and m = 1 (mutants that stopped
+    W's product at the first robot without rows, or skipped the drift compensation for a single
+    row, matched every other scene)."""
+    kins = [RobotKinematics("psm", "psm", aim_base([-0.1, 0.0, 0.1], [0.0, 0.0, 0.0])),
+            RobotKinematics("arm", "infant_arm", yaw_base([0.4, 0.0, 0.0], np.pi))]
+    q0 = [np.array([0.1, -0.1, 0.12, 0.3, 0.2, -0.1]), np.array([0.358, 1.009, 1.951, -1.984, 1.627, -0.033, -0.449])]
+    for k, q in zip(kins, q0):
+        k.update(q)
+    floor = C.PointPlane("floor", C.RobotPoint(1), [[0.0, 0.0, 1.0]], [kins[1].t[2] - 0.004], d_safe=0.001, eta_d=2.0)
+    cons = [floor, C.JointLimits("arm/jl", 1, eta_d=3.0, margin=0.02)]
+    cfg = QPConfig(alpha=0.9, beta=0.4, eta=15.0, lambdas=[[0.02] * 6, [0.01] * 6 + [0.0]], dt=0.001)
+    return Scene("one-row", kins, cons, cfg, q0)
+
+
 SCENES = {"infant": infant_scene, "dvrk": dvrk_scene, "three-psm": lambda: shipped_scene("three-psm"),
-          "mixed": mixed_scene}
+          "mixed": mixed_scene, "one-row": one_row_scene}
 
 
 def _targets(t0, r0, k, push):
