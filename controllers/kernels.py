@@ -49,7 +49,7 @@ _max = _jit(_max, "float64(float64, float64)")
 
 def _finish_step(Jb, c6, col0, v, S, P_full, prow, pcol, Px, lam_px, f,
                  G, rslot0, slot_frame, W,
-                 flags, w, slack, scale, one_minus_eta_dt, drift_rows, drift_a, drift_b, b_next,
+                 flags, w, slack, scale, one_minus_eta_dt, drift_rows, drift_a, drift_b,
                  q, q_prev, dq, dq_jump2, dt, inv_dt, curvature_bound,
                  JL, jl_eta, v_max, margin, B, l, u,
                  W_ext, aidx, Ax, arena):
@@ -90,30 +90,41 @@ def _finish_step(Jb, c6, col0, v, S, P_full, prow, pcol, Px, lam_px, f,
                     for k in range(6):
                         acc += G[r, 6 * s + k] * Jb[i, fr, k, c - c0]
                 W[r, c] = acc
-    # --- drift compensation (TeleopQP._compensate_drift's docstring)
+    # --- drift compensation (see README, "Why the plain VFI leaks"). Each row keeps the slack
+    # g >= 0 of its constraint (g = h - h_safe, or h_safe - h for a safe zone; h = d for planes,
+    # d**2 otherwise) through g_dot >= -eta_d g. A step moves along the linearisation, so g falls
+    # short of its first-order prediction g + sigma (dt w - W dq) - dt eta g by about
+    # 1/2 dq^T (d2g/dq2) dq; eta_d g alone pulls back only eta_d dt of that per step, and the drift
+    # settles at drift / (eta_d dt). Here the last step's shortfall, measured along the actual
+    # joint displacement, tightens the row by shortfall / dt. It only ever tightens, is capped at
+    # curvature_bound |dq|^2 (a kink of a segment distance is not drift), applies to smooth rows
+    # only (drift_rows), and is skipped after a jump in q (re-enable).
     if flags[0] != 0 and m > 0:
-        for r in range(m):
-            b_next[r] = scale[r] * w[r] * dt + slack[r] * one_minus_eta_dt[r]
+        compensate = False
+        cap = 0.0
         if flags[1] != 0:
             dq2 = 0.0
             for c in range(n):
                 dq[c] = q[c] - q_prev[c]
                 dq2 += dq[c] * dq[c]
             if dq2 <= dq_jump2:
+                compensate = True
                 cap = curvature_bound * dq2
-                for r in range(m):
-                    pred = 0.0
-                    for c in range(n):
-                        pred += drift_a[r, c] * dq[c]
-                    short = _min(_max(drift_b[r] - pred - slack[r], 0.0), cap)
-                    if flags[2] == 0:
-                        short *= drift_rows[r]
-                    w[r] -= short / scale[r] * inv_dt
         for r in range(m):
             sr = scale[r]
+            # this step's prediction of the next slack, from w before its own correction
+            b_next = sr * w[r] * dt + slack[r] * one_minus_eta_dt[r]
+            if compensate:
+                pred = 0.0
+                for c in range(n):
+                    pred += drift_a[r, c] * dq[c]
+                short = _min(_max(drift_b[r] - pred - slack[r], 0.0), cap)
+                if flags[2] == 0:
+                    short *= drift_rows[r]
+                w[r] -= short / sr * inv_dt
             for c in range(n):
                 drift_a[r, c] = sr * W[r, c]
-            drift_b[r] = b_next[r]
+            drift_b[r] = b_next
         flags[1] = 1
     # --- bounds: max(-v_max, eta_jl (q_lim - q)) clipped to the velocity limits, then the margin
     crossed = False
@@ -161,7 +172,7 @@ def _violation(W, w, x, lb, ub):
 
 finish_step = _jit(_finish_step, f"float64({_F4}, {_F2}, {_I1}, {_F1}, {_F2}, {_F2}, {_I1}, {_I1}, {_F1}, {_F1}, {_F1}, "
                                  f"{_F2}, {_I1}, {_I1}, {_F2}, "
-                                 f"{_I1}, {_F1}, {_F1}, {_F1}, {_F1}, {_F1}, {_F2}, {_F1}, {_F1}, "
+                                 f"{_I1}, {_F1}, {_F1}, {_F1}, {_F1}, {_F1}, {_F2}, {_F1}, "
                                  f"{_F1}, {_F1}, {_F1}, float64, float64, float64, float64, "
                                  f"{_F2}, {_F1}, {_F1}, float64, {_F2}, {_F1}, {_F1}, "
                                  f"{_F1}, {_I1}, {_F1}, {_F1})")

@@ -45,11 +45,9 @@ from . import quaternion as Q
 from .constraints import Constraint, JointLimits
 
 _S = osqp.SolverStatus
-# The ufunc reductions themselves: ndarray.sum/max/any go through a Python wrapper in numpy's
-# _methods module first (the same reduction, bit for bit, at a few hundred ns more per call).
 OSQP_INFTY = 1e30
 # Bound on |d2 g / dq2| for every row here (g in m or m^2, q in rad or m): about 10x the largest
-# curvature of a tip or shaft distance of these arms. Caps the drift compensation (see below).
+# curvature of a tip or shaft distance of these arms. Caps the drift compensation (kernels.py).
 DRIFT_CURVATURE_BOUND = 10.0
 # A joint displacement between two steps longer than this many periods at full joint speed is a
 # jump (a re-enable that re-captured the setpoint), not a step: no drift compensation across it.
@@ -212,7 +210,6 @@ class TeleopQP:
         # c_i = sqrt(w_i alpha) on the linear rows, sqrt(w_i (1 - alpha) / 4) on the angular rows
         # (J_r~^T J_r~ = J_w^T J_w / 4); and f_i = S_i^T v_i with v_i = eta [sqrt(w_i alpha) t~;
         # 2 sqrt(w_i (1 - alpha)) g] (g from ``rotation_term``), so that c v = w eta [alpha t~; (1 - alpha) g].
-        # (tiled to each Jacobian's shape: broadcasting a column costs more than the product)
         self._c6 = np.array([[math.sqrt(wi * a)] * 3 + [0.5 * math.sqrt(wi * (1.0 - a))] * 3 for wi in w]).reshape(self.N, 6)
         self._vt = [eta * math.sqrt(wi * a) for wi in w]
         self._vr = [2.0 * eta * math.sqrt(wi * (1.0 - a)) for wi in w]
@@ -284,8 +281,6 @@ class TeleopQP:
                                                                for _ in range(c.rows)])
         self._drift_a = np.zeros((self.m, self.n))   # sigma * W of the previous step
         self._drift_b = np.zeros(self.m)             # predicted slack terms of the previous step
-        self._drift_b_next = np.zeros(self.m)
-        self._drift_tmp = np.zeros(self.m)
         # [drift compensation on, a previous step to compensate against, every row smooth]
         self._flags = np.zeros(3, dtype=np.int64)
         self._flags[0] = bool(config.drift_compensation)
@@ -371,12 +366,12 @@ class TeleopQP:
         self.zero = np.zeros(self.n)
         self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
-        # the kernel's arguments, all of them arrays made once (floats as 0-d reads below)
+        # the kernel's arguments: arrays made once and the constant floats
         self._kargs = (self._Jb, self._c6, self.col0.astype(np.int64), self._v, self._S, self._P_full, self._prow,
                        self._pcol, self._Px, self._lam_px, self.f,
                        self._G_all, self._rslot0, self._slot_frame, self.W,
                        self._flags, self.w, self._slack, self._scale, self._one_minus_eta_dt, self._drift_rows,
-                       self._drift_a, self._drift_b, self._drift_b_next, self._qall, self._q_prev, self._dq,
+                       self._drift_a, self._drift_b, self._qall, self._q_prev, self._dq,
                        self._dq_jump2, float(config.dt), self._inv_dt, DRIFT_CURVATURE_BOUND,
                        self._JL, self._jl_eta, self.v_max, float(config.margin), self._B, self.l, self.u,
                        self._W_ext, self._aidx, self._Ax, self._arena)
@@ -469,7 +464,7 @@ class TeleopQP:
 
     def _assemble_constraints(self, qs) -> float:
         """Every VFI row's gradients and w (the constraints'), then the kernel: P and f, W = G J
-        per robot, the drift compensation (``_compensate_drift``), the joint-limit and velocity
+        per robot, the drift compensation (see ``kernels``), the joint-limit and velocity
         bounds, the tightened l, u and A's data. Returns the sum of everything the solver sees.
 
         Bounds: max(-v_max, eta_jl (q_min' - q)) <= qdot <= min(v_max, eta_jl (q_max' - q)), so a
@@ -584,21 +579,6 @@ class TeleopQP:
         us = (time.perf_counter() - t) * 1e6
         x = np.array(x, dtype=float)
         return x, int(flag), int(info.get("iterations", 0)), us
-
-    @staticmethod
-    def _compensate_drift() -> None:
-        """(Done by ``kernels.finish_step``.) Discrete-time correction of the VFI rows (see README, "Why the plain VFI leaks").
-
-        Each row keeps the slack g >= 0 of its constraint (g = h - h_safe, or h_safe - h for a
-        safe zone; h = d for planes, d**2 otherwise) through g_dot >= -eta_d g. A 1 ms step moves
-        along the linearisation, so g falls short of its first-order prediction by about
-        1/2 dq^T (d2g/dq2) dq every step; eta_d g pulls back only eta_d*dt of the excess per step,
-        so with eta_d = 1/s the drift settles at drift/(eta_d dt), half a millimetre on an entry
-        sphere. Here the shortfall of the last step, measured along the actual joint displacement,
-        tightens the row by shortfall/dt: the part of the residual zeta that discretisation adds.
-        It only ever tightens, is capped at DRIFT_CURVATURE_BOUND * |dq|^2 (a kink of a segment
-        distance is not drift), and is skipped after a jump in q (re-enable).
-        """
 
     def _solve(self):
         """Update the numeric data in place and solve; returns (x copy, status, iterations, us)."""
