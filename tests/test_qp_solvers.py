@@ -248,6 +248,31 @@ def test_a_daqp_error_fails_one_step_and_the_next_step_starts_a_new_model(monkey
     assert np.allclose(res.qdot, _fresh_daqp(qp)[0], rtol=0.0, atol=1e-12)
 
 
+def test_a_non_finite_daqp_solution_fails_one_step_and_the_next_step_starts_a_new_model(monkeypatch):
+    """DAQP's model reporting success with a NaN in x is refused (non_finite_output, zero command)
+    and its model is dropped: the next step sets up a new one and is solved (a kept model, or
+    anything but None in its place, would fail that step too)."""
+    qp, sc = _daqp_qp(monkeypatch)
+    t, r = sc.home_targets()
+    assert qp.step(sc.q0, t, r).ok
+    model = qp._daqp_model
+
+    def nan_solve():
+        x, fval, flag, info = model.solve()
+        x = np.array(x)
+        x[0] = np.nan
+        return x, fval, 1, info
+
+    qp._daqp_model = types.SimpleNamespace(update=model.update, solve=nan_solve)
+    res = qp.step(sc.q0, t, r)
+    assert (res.ok, res.status, res.solver) == (False, "non_finite_output", "daqp")
+    assert not res.qdot.any() and qp._daqp_model is None
+    td = [x + [0.0, 0.0, -0.03] for x in t]
+    res = qp.step(sc.q0, td, r)
+    assert res.ok and res.status == "solved" and res.solver == "daqp"
+    assert np.allclose(res.qdot, _fresh_daqp(qp)[0], rtol=0.0, atol=1e-12)
+
+
 def test_the_public_osqp_api_path_reports_osqps_solve_time_and_warns_nothing():
     """On the public-API path a step's solve time is the time OSQP reports for that solve (its
     info, read after the step) in microseconds, exactly; and the step emits no warning (OSQP's
