@@ -54,6 +54,7 @@ from typing import Callable, Iterable
 
 from drivers.can402 import protocol as P
 from drivers.can402.settings import loopback_port, remote_port
+from sim_backends.can_loopback import LoopbackServerBus
 from sim_backends.inject import split_at
 from sim_backends.servo import servo_step
 
@@ -474,6 +475,14 @@ class SimCanNetwork:
         heartbeat is due), on the real clock, until ``stop`` is set."""
         bus, drives = self.buses[name], self.drives[name]
         recv = bus.recv
+        # A loopback client stamps its frames with their send time on CLOCK_MONOTONIC (the clock
+        # used here): a frame is taken at that instant, as a drive takes a SYNC when it is on the
+        # wire. The receive time instead is when this bus's thread got to it, which on a loaded
+        # machine lags by milliseconds, differently on each bus: an arm's axes on two buses would
+        # sample and follow their targets on different time bases (a reading that no one
+        # configuration of the arm had). Unstamped frames (0), stamps ahead of now or older than
+        # the drives' last SYNC fall back to the receive time.
+        stamped = isinstance(bus, LoopbackServerBus)
         while not stop.is_set():
             now = time.monotonic()
             wait = HEARTBEAT_IDLE_S
@@ -496,8 +505,12 @@ class SimCanNetwork:
                     self.frames += 1
                     if not (m.is_error_frame or m.is_extended_id or m.is_remote_frame):
                         data = bytes(m.data)
+                        at = now
+                        if stamped and 0.0 < m.timestamp <= now:
+                            at = max(m.timestamp, max((d.sync_t for d in drives if d.sync_t is not None),
+                                                      default=m.timestamp))
                         for d in drives:
-                            d.on_frame(m.arbitration_id, data, now)
+                            d.on_frame(m.arbitration_id, data, at)
                 for d in drives:
                     d.tick(now)
 

@@ -556,3 +556,50 @@ def test_one_client_that_stops_reading_does_not_stall_the_bus_for_the_others():
         a.shutdown()
         deaf.close()
         srv.shutdown()
+
+
+def test_a_sync_is_taken_at_its_send_time_not_when_sim_cans_bus_thread_gets_to_it():
+    """The loopback client stamps its frames with their send time (CLOCK_MONOTONIC) and sim-can's
+    drives take a SYNC at that instant: a bus thread that gets to the SYNC 50 ms late (here held
+    off by the network's lock; on a loaded machine, by the scheduler, differently on each bus)
+    neither samples nor steps the servo at its own time. Before: the SYNC was taken at the thread's
+    receive time, so an arm's axes on two buses followed and sampled on different time bases (the
+    readings of the real-clock peg transfer crossed the entry sphere by up to 0.2 mm where the
+    commanded joints never did)."""
+    from sim_backends.servo import servo_step
+    from sim_backends.sim_can import SimCanNetwork, SimDrive
+
+    port = free_ports(1)[0]
+    srv = LoopbackServerBus(port, "a")
+    d = SimDrive(1, position=0, bandwidth_hz=30.0)
+    d.state = P.State.OPERATION_ENABLED
+    d.od[(P.TARGET_POSITION, 0)] = 100_000           # a step to follow
+    net = SimCanNetwork({"a": srv}, [("a", d)])
+    stop = threading.Event()
+    th = threading.Thread(target=net.run_forever, args=(stop,), daemon=True)
+    th.start()
+    bus = L.LoopbackBus(f"tcp://127.0.0.1:{port}")
+    try:
+        sent = []
+        for _ in range(2):
+            with net.locked():                   # the bus thread gets to the SYNC 50 ms late
+                t0 = time.monotonic()
+                bus.send_frame(P.SYNC_ID, b"")
+                t1 = time.monotonic()
+                time.sleep(0.05)
+            sent.append((t0, t1))
+            t_end = time.monotonic() + 2.0
+            while d.syncs < len(sent) and time.monotonic() < t_end:
+                time.sleep(0.001)
+            assert d.syncs == len(sent)
+            assert t0 <= d.sync_t <= t1, (d.sync_t - t0, t1 - t0)
+            if len(sent) == 1:
+                q1, qd1, t_first = d.q, d.qd, d.sync_t
+        # the servo stepped over the time between the two SYNCs' send times, not the receive times
+        q, _ = servo_step(q1, qd1, 100_000.0, 0.0, d.omega, d.sync_t - t_first)
+        assert d.q == pytest.approx(float(q), abs=1e-6)
+    finally:
+        bus.shutdown()
+        stop.set()
+        th.join(3.0)
+        net.close()

@@ -161,7 +161,10 @@ class LoopbackBus(can.BusABC):
             raise can.CanOperationError(self._broken)
         if len(data) > 8:
             raise ValueError(f"a classic CAN frame carries at most 8 bytes, not {len(data)}")
-        self._tx += FRAME.pack(0.0, arbitration_id & ID_MASK, len(data), data)
+        # stamped with its send time on CLOCK_MONOTONIC (the clock of every process of this
+        # machine): sim-can's drives take a SYNC at that instant, as a drive on a wire would,
+        # not when a thread of the other process gets to it (sim_can.SimCanNetwork.serve_bus)
+        self._tx += FRAME.pack(time.monotonic(), arbitration_id & ID_MASK, len(data), data)
         if not self._held:
             self.flush()
 
