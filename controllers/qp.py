@@ -364,7 +364,6 @@ class TeleopQP:
         self._daqp_bu = np.zeros(m + n)  # DAQP's bounds: the n simple bounds first, then the rows
         self._daqp_bl = np.full(m + n, -1e30)
         self.zero = np.zeros(self.n)
-        self.last_x = np.zeros(self.n)
         self._daqp_streak = 0
         # the kernel's arguments: arrays made once and the constant floats
         self._kargs = (self._Jb, self._c6, self.col0.astype(np.int64), self._v, self._S, self._P_full, self._prow,
@@ -440,7 +439,6 @@ class TeleopQP:
         # quite optimal); anything still violating a hard constraint is refused.
         ok = viol <= self.config.tolerance
         label = ("solved" if status == _S.OSQP_SOLVED else "solved_inaccurate") if ok else "violation"
-        self.last_x = x
         return QPResult(ok, label, x if ok else self.zero.copy(), iters, solve_us,
                         (time.perf_counter() - t0) * 1e6, viol, scaled, np.array(te), np.array(re), solver)
 

@@ -933,3 +933,48 @@ def test_reported_solve_time_is_osqp_time_in_microseconds():
         assert 1.0 < res.solve_time_us <= res.step_time_us <= wall_us
         assert res.solve_time_us == qp._ext.info.solve_time * 1e6
 
+
+
+def test_a_fallback_after_a_timed_osqp_solve_reports_both_solve_times(monkeypatch):
+    """A step that ran OSQP (123 us, stopped at max_iter) and then DAQP's fallback reports the
+    two solves' times together: OSQP's 123 us plus DAQP's one tick of the fake clock."""
+    x = np.full(14, 1e-4)
+    qp, sc = _stalling_qp(monkeypatch, lambda *a, **k: (x.copy(), 0.0, 1, {}))
+    monkeypatch.setattr(qp, "_solve", lambda: (np.zeros(qp.n), 7, 150, 123.0))
+    t, r = sc.home_targets()
+    res = qp.step(sc.q0, t, r)
+    assert res.ok and res.solver == "daqp" and res.solve_time_us == 123.0 + 5e5
+
+
+def test_an_inaccurate_solution_that_is_feasible_is_used_and_labelled_so():
+    """OSQP's 'solved inaccurate' x goes to DAQP's fallback first (its exact solution, status
+    solved); without the fallback it is used once certified feasible, as status
+    solved_inaccurate (not solved): the label tells a user the optimum was not reached."""
+    sc = infant_scene()
+    t, r = sc.home_targets()
+    for fallback, want in ((True, (True, "solved", "daqp")), (False, (True, "solved_inaccurate", "osqp"))):
+        qp = TeleopQP(sc.kins, sc.constraints, replace(sc.config, fallback=fallback))
+        x = np.full(qp.n, 1e-5)
+        qp._solve = lambda x=x: (x.copy(), qp_module._S.OSQP_SOLVED_INACCURATE, 150, 1.0)
+        res = qp.step(sc.q0, t, r)
+        assert (res.ok, res.status, res.solver) == want
+        assert res.max_violation <= qp.config.tolerance
+        if not fallback:
+            assert np.array_equal(res.qdot, x)
+
+
+def test_a_solution_still_violating_after_certification_is_refused_with_a_zero_command():
+    """A tip 10 mm beyond a plane (its row's w < 0: zero motion violates it too, so scaling x
+    back cannot help) and a 'solved' x that moves it further: status violation, ok False, the
+    command zero (not the violating x, nor its scaled copy), the violation reported."""
+    sc = infant_scene()
+    t, r = sc.home_targets()
+    z = sc.make_qp().kins[0].t[2]
+    cons = list(sc.constraints) + [C.PointPlane("behind", C.RobotPoint(0), [[0, 0, 1.0]], [z + 0.01])]
+    qp = TeleopQP(sc.kins, cons, sc.config)
+    x = np.full(qp.n, 0.05)
+    qp._solve = lambda: (x.copy(), 1, 10, 1.0)         # 1 = solved
+    res = qp.step(sc.q0, t, r)
+    assert qp.w[-1] < 0.0
+    assert (res.ok, res.status) == (False, "violation")
+    assert np.array_equal(res.qdot, np.zeros(qp.n)) and res.max_violation > qp.config.tolerance
