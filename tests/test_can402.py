@@ -1075,3 +1075,129 @@ def test_a_heartbeat_on_the_bridges_node_heard_in_the_set_up_fails_the_activate(
         other.shutdown()
         dev.shutdown()
         net.close()
+
+
+# ----------------------------------------------------------------------------- SYNC skew
+class _SkewClock:
+    """The driver's skew clock for a test: 1 us per read, plus the pauses injected."""
+
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        self.t += 1e-6
+        return self.t
+
+
+def _pause_before_second_bus(dev, pauses: list):
+    """Each of the next cycles' sends pauses ``pauses.pop(0)`` s (on the driver's skew clock)
+    before the robot's second bus (a host pause between two buses' writes), none once the list is
+    empty. Virtual buses are served at the simulated instant (the driver measures no skew there):
+    these sends are timed as on a wire, on a clock of the test's (the machine's load plays no part)."""
+    link = dev._link_axes[1][0]
+    hold = link.hold
+    clock = dev._skew_clock = _SkewClock()
+
+    def paused_hold():
+        if pauses:
+            clock.t += pauses.pop(0)
+        hold()
+
+    link.hold = paused_hold
+
+
+def test_a_reading_whose_syncs_left_the_buses_apart_is_held_back_and_a_run_of_them_trips_the_watchdog(rig):
+    """The left arm's axes are on two buses. A cycle whose second bus's SYNC left 3 ms after the
+    first's (over can.max_sync_skew_s, 0.5 ms) gives no new joint sample at the next read (its
+    axes were sampled 3 ms apart: a pose the arm never held); the last sample stays, the round is
+    counted, a notice says why, and the next coherent round is published. A run of skewed
+    rounds is a stale robot: FAULT by the staleness watchdog, not readings of poses never held."""
+    _following(rig)
+    b, dev = rig.b, rig.system.slaves[0]
+    assert len(dev._link_axes) == 2 and rig.wc.can.max_sync_skew_s == 0.0005
+    pauses = []
+    _pause_before_second_bus(dev, pauses)
+    seqs = []
+    for k in range(6):
+        if k == 2:
+            pauses.append(0.003)          # the write of cycle 2: its round answers at read 3
+        rig.cycle()
+        seqs.append(b.slave_snaps[0].seq)
+    steps = np.diff(seqs).tolist()
+    assert steps == [1, 0, 1, 1, 1] or steps == [1, 1, 0, 1, 1], (steps, seqs)
+    assert dev.skewed_rounds == 1
+    notes = [e.message for e in b.events if e.source == dev.name and "held back" in e.message]
+    assert len(notes) == 1 and "apart (limit 0.50 ms)" in notes[0], notes
+    assert b.state is TeleopState.FOLLOWING and rig.system.slaves[1].skewed_rounds == 0
+    pauses.extend([0.003, 0.0, 0.003, 0.0, 0.003, 0.0])  # three more, apart: the watchdog holds
+    rig.cycle(6)
+    assert dev.skewed_rounds == 4 and b.state is TeleopState.FOLLOWING
+    pauses.extend([0.003] * 10)
+    rig.cycle(10)
+    assert b.state is TeleopState.FAULT
+    assert "left" in b.fault_reason and ("old" in b.fault_reason or "no new sample" in b.fault_reason), b.fault_reason
+    assert dev.skewed_rounds >= 6
+
+
+def test_with_the_skew_check_off_every_complete_round_is_published():
+    """can.max_sync_skew_s = 0: the same pauses hold nothing back. (And on virtual buses, which
+    sim-can serves in this process at the simulated instant, nothing is measured at all.)"""
+    data = _data()
+    data["can"]["max_sync_skew_s"] = 0.0
+    r = Rig(W.parse(data, "infant-can.toml", base_dir=CONFIGS))
+    try:
+        _following(r)
+        dev = r.system.slaves[0]
+        _pause_before_second_bus(dev, [0.003] * 3)
+        assert dev._skew_clock is not None
+        seqs = []
+        for _ in range(5):
+            r.cycle()
+            seqs.append(r.b.slave_snaps[0].seq)
+        assert np.diff(seqs).tolist() == [1, 1, 1, 1] and dev.skewed_rounds == 0
+        assert r.b.state is TeleopState.FOLLOWING
+    finally:
+        r.close()
+
+
+def test_on_virtual_buses_no_skew_is_measured(rig):
+    """Virtual buses are served in this process at the cycle's simulated instant: a host pause
+    between two buses' sends holds no reading back there (the in-process tests stay independent
+    of the machine's load), while every other interface is timed (test above)."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    assert dev._skew_clock is None
+    link = dev._link_axes[1][0]
+    hold = link.hold
+    link.hold = lambda: (time.sleep(0.003), hold())
+    seqs = []
+    for _ in range(4):
+        rig.cycle()
+        seqs.append(rig.b.slave_snaps[0].seq)
+    assert np.diff(seqs).tolist() == [1, 1, 1] and dev.skewed_rounds == 0
+
+
+def test_the_skew_counts_from_each_buss_sync_not_from_the_end_of_its_write(rig):
+    """A pause inside the first bus's write, after its SYNC was queued (a loopback SYNC is stamped
+    when queued, and a drive on a wire takes it when it leaves), splits the two SYNCs just the
+    same: the reading is held back. (Timed after each bus's write instead, the pause would hide
+    in the first bus's time: measured, that let 0.08-0.19 mm crossings of the entry sphere through
+    in the two-process peg transfer.)"""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    clock = dev._skew_clock = _SkewClock()
+    link = dev._link_axes[0][0]
+    flush = link.flush
+    pause = [0.003]
+
+    def paused_flush():
+        flush()
+        if pause:
+            clock.t += pause.pop()
+
+    link.flush = paused_flush
+    seqs = []
+    for _ in range(4):
+        rig.cycle()
+        seqs.append(rig.b.slave_snaps[0].seq)
+    assert dev.skewed_rounds == 1 and np.diff(seqs).tolist().count(0) == 1, seqs

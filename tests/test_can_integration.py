@@ -94,15 +94,20 @@ def test_infant_peg_transfer_end_to_end_on_sim_can(tmp_path):
     finally:
         sim_rc, stats = sim.close()
     assert rc == 0, err
-    assert s["final_state"] == "FOLLOWING" and not s["faults"], s["faults"]
+    # warnings and faults, but for the readings the driver held back because a host pause split a
+    # cycle's SYNCs between an arm's two buses (can.max_sync_skew_s): the driver doing its job
+    held = [e for e in s["faults"] if e["code"] == "device_notice" and "held back" in e["message"]]
+    others = [e for e in s["faults"] if e not in held]
+    assert s["final_state"] == "FOLLOWING" and not others, others
     c = s["constraints"]
     entry = max(c[f"{side}/entry_sphere"]["max_violation_mm"] for side in ("left", "right"))
     planes = max(v["max_violation_mm"] for k, v in c.items() if "/cuboid/" in k)
-    # simulated time at 1 ms: 0.05 and 0.014 mm. Here the shipped 2 ms, the servo model integrated
-    # on the real clock in another process, and overruns (100-170 in 7500 cycles in trials, another
-    # job loading the machine): the entry spheres were crossed by 0.025-0.063 mm, the walls by 0.0
-    # in three runs (over python-can-remote at 5 ms: 0.31 and 0.011 mm). Bounds: 0.25 and 0.05 mm.
-    assert entry <= 0.25 and planes <= 0.05, (entry, planes)
+    # The bounds of simulated time (test_scenarios: 0.05 and 0.014 mm). Before sim-can took a SYNC
+    # at its send time and the driver held back the readings of skewed SYNCs, the readings here
+    # crossed the entry spheres by 0.02-0.2 mm (axes of one arm sampled milliseconds apart, in
+    # poses the arm never held) where the commanded joints never did; after both, 0.010, 0.027
+    # and 0.047 mm in three runs beside a mutation run, the walls 0.0.
+    assert entry <= 0.05 and planes <= 0.014, (entry, planes)
     # the operators really pressed: shafts at the entry-sphere boundary, tips at the walls
     assert min(c[f"{side}/entry_sphere"]["max_distance_mm"] for side in ("left", "right")) > 1.9
     assert min(v["min_distance_mm"] for k, v in c.items() if "/cuboid/" in k) < 0.5

@@ -414,6 +414,8 @@ def test_the_can402_driver_follows_sim_can_drives_over_loopback_and_faults_when_
     stop = threading.Event()
     serving.start()
     devs = A.build(wc).slaves
+    # real buses are timed: a cycle whose SYNCs left an arm's buses apart is held back (test_can402)
+    assert all(d._skew_clock is time.monotonic for d in devs)
     try:
         for d in devs:
             assert d.configure().ok and d.activate().ok, d.status.message

@@ -26,7 +26,10 @@ every drive it finds de-energized. A cycle whose write did not happen (the bridg
 disabled, say) gets its RPDOs (the held target) and SYNC at the next read, so the drives' TPDOs
 and the watchdogs keep going. A joint sample is published (new ``seq``, stamped with the read
 that took it: its arrival, within one period of the SYNC it answered) only when every axis
-answered; a TPDO that arrives late is taken in the next read.
+answered, and not when that cycle's SYNCs left the robot's buses more than
+``can.max_sync_skew_s`` apart (a host pause between two buses' writes: the axes were sampled at
+different times, in a pose the robot never held; counted in ``skewed_rounds``, with a
+notice); a TPDO that arrives late is taken in the next read.
 
 Faults, latched until an explicit enable: a heartbeat missing beyond its axis's timeout or one
 that says the node left operational, an EMCY (code and error register decoded), a statusword
@@ -337,6 +340,14 @@ class Can402Slave(SlaveDevice):
         self._pending_sync = False      # the SYNC of this cycle is still to be sent
         self._syncs = 0                 # SYNCs sent since the last resolution
         self._sync_t = 0.0
+        # how far apart (s, monotonic) the last cycle's SYNCs left this robot's buses, and the
+        # complete readings held back since because that was more than can.max_sync_skew_s
+        self._sync_skew = 0.0
+        self.skewed_rounds = 0
+        # what the skew is measured with: none on python-can ``virtual`` buses only, which sim-can
+        # serves in this process at the simulated instant of the cycle (no wire, no skew)
+        self._skew_clock = None if all(link.spec.interface == "virtual" for link in self.links.values()) \
+            else time.monotonic
         self._write_t = 0.0
         self._stamp = 0.0
         self._seq = 0
@@ -715,6 +726,7 @@ class Can402Slave(SlaveDevice):
         if beat:
             self._hb_next = now + self._hb_period
         self._failed_links.clear()
+        first = last = None            # when the first and the last bus's SYNC left (monotonic)
         for link, axes in self._link_axes:
             at = None                  # the axis being sent; "sync", "flush" after them (for the message)
             try:
@@ -724,6 +736,10 @@ class Can402Slave(SlaveDevice):
                     self.rpdos_sent += 1
                 at = "sync"
                 link.send(P.SYNC_ID, b"")
+                if self._skew_clock is not None:   # the SYNC's instant (a loopback frame's stamp)
+                    last = self._skew_clock()
+                    if first is None:
+                        first = last
                 self.syncs_sent += 1
                 if beat:
                     at = "heartbeat"
@@ -748,6 +764,7 @@ class Can402Slave(SlaveDevice):
             self._watch_armed = True   # every bus had its heartbeat: the walk may energize the drives
         self._syncs += 1
         self._sync_t = now
+        self._sync_skew = 0.0 if first is None else last - first
 
     # ------------------------------------------------------------------ the loop
     def on_read(self, now: float) -> SlaveSnapshot:
@@ -763,6 +780,8 @@ class Can402Slave(SlaveDevice):
                 ax.sample_t = None
         self._poll(now)
         complete = self._resolve(now)
+        if complete and self._skewed():
+            complete = False
         if complete:
             pos = np.fromiter((ax.to_si(ax.position) for ax in self.axes), float, self.n_joints)
             stamp = now
@@ -791,6 +810,20 @@ class Can402Slave(SlaveDevice):
         self._pending_sync = True
         return SlaveSnapshot(self._stamp, self._position.copy(), self._velocity.copy(), self._state(), True,
                              self._seq)
+
+    def _skewed(self) -> bool:
+        """The complete reading now answers SYNCs that left the robot's buses more than
+        ``can.max_sync_skew_s`` apart (a host pause between two buses' writes): its axes were
+        sampled at different times, in a pose the robot never held. Such a reading is held back
+        and counted, with a notice (the bridge's event log folds repeats), and the last sample
+        stays."""
+        limit = self.can.max_sync_skew_s
+        if limit <= 0.0 or self._sync_skew <= limit:
+            return False
+        self.skewed_rounds += 1
+        self._notices.append(f"joint reading held back: the last SYNCs left the buses {self._sync_skew * 1e3:.2f} ms "
+                             f"apart (limit {limit * 1e3:.2f} ms)")
+        return True
 
     def _state(self) -> OperatingState:
         if self._fault is not None:

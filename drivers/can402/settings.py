@@ -98,6 +98,11 @@ class CanSection(Strict):
     tpdo_missing_syncs: Annotated[int, Field(ge=1, le=25, description="SYNCs in a row without an axis's TPDO that "
                                              "are a FAULT; 3 for drives on a CAN bus, more only to try things over "
                                              "sim-can on a loaded machine")] = 3
+    max_sync_skew_s: Annotated[float, Field(ge=0.0, le=0.01, description="s between the first and the last of "
+                                            "one cycle's SYNCs on a robot's buses beyond which the readings "
+                                            "answering them are not published (the robot's axes were sampled at "
+                                            "different times: a pose it never held); the last sample stays and "
+                                            "the staleness watchdog counts on. 0: no check")] = 0.0005
     bridge_node: Annotated[int, Field(ge=1, le=127, description="the CANopen node id of the bridge's heartbeat "
                                       "(no drive on a bus of the workcell may have it)")] = 127
     bridge_heartbeat_timeout_s: Annotated[float, Field(ge=0.0, le=2.0, description="s without the bridge's heartbeat "
