@@ -978,3 +978,21 @@ def test_a_solution_still_violating_after_certification_is_refused_with_a_zero_c
     assert qp.w[-1] < 0.0
     assert (res.ok, res.status) == (False, "violation")
     assert np.array_equal(res.qdot, np.zeros(qp.n)) and res.max_violation > qp.config.tolerance
+
+
+def test_a_fallback_that_fails_in_the_daqp_streak_ends_the_streak(monkeypatch):
+    """In the DAQP streak that follows a fallback (OSQP not run), a DAQP failure is a failed step
+    with status fallback_failed (OSQP was not run, so no OSQP status applies), zero command, and
+    the streak ends: the next step runs OSQP again."""
+    x = np.full(14, 1e-4)
+    answers = [(x.copy(), 0.0, 1, {}), (x.copy(), 0.0, -1, {})]
+    qp, sc = _stalling_qp(monkeypatch, lambda *a, **k: answers.pop(0) if answers else (x.copy(), 0.0, 1, {}))
+    osqp_runs = []
+    monkeypatch.setattr(qp, "_solve", lambda: osqp_runs.append(1) or (np.zeros(qp.n), 7, 150, 0.0))
+    t, r = sc.home_targets()
+    assert qp.step(sc.q0, t, r).solver == "daqp" and len(osqp_runs) == 1   # the fallback: a streak
+    res = qp.step(sc.q0, t, r)
+    assert (res.ok, res.status) == (False, "fallback_failed") and not res.qdot.any()
+    assert len(osqp_runs) == 1                                               # OSQP was not run
+    qp.step(sc.q0, t, r)
+    assert len(osqp_runs) == 2                                               # the streak ended
