@@ -996,3 +996,31 @@ def test_a_fallback_that_fails_in_the_daqp_streak_ends_the_streak(monkeypatch):
     assert len(osqp_runs) == 1                                               # OSQP was not run
     qp.step(sc.q0, t, r)
     assert len(osqp_runs) == 2                                               # the streak ended
+
+
+def test_the_period_given_to_the_controller_overrides_the_configs():
+    """TeleopQP(..., dt=...) (the loop passes its own period): the controller's dt is that one,
+    in its rows too (the VFI's 1 - eta_d dt), and the caller's config is left as it was."""
+    sc = infant_scene()
+    assert sc.config.dt != 0.004
+    qp = TeleopQP(sc.kins, sc.constraints, sc.config, dt=0.004)
+    assert qp.config.dt == 0.004 and sc.config.dt != 0.004
+    eta_d = np.array([c.eta_d for c in qp.constraints for _ in range(c.rows)])
+    assert np.allclose(qp._one_minus_eta_dt, 1.0 - 0.004 * eta_d, rtol=0.0, atol=1e-15)
+
+
+def test_without_lambdas_the_damping_is_zero_and_a_wrong_length_is_refused():
+    """QPConfig.lambdas None: no joint damping (the same P as explicit zeros); lambdas with the
+    right number of robots but a wrong number of joints for one is refused, naming the rule."""
+    sc = infant_scene()
+    t, r = sc.home_targets()
+    zeros = [[0.0] * k.n for k in sc.kins]
+    Ps = []
+    for lam in (None, zeros):
+        qp = TeleopQP(sc.kins, sc.constraints, replace(sc.config, lambdas=lam))
+        qp.step(sc.q0, [x + [0.002, 0.0, 0.0] for x in t], r)
+        Ps.append(qp.dense_problem()[0])
+    assert np.array_equal(Ps[0], Ps[1])
+    bad = [list(sc.config.lambdas[0]), list(sc.config.lambdas[1])[:-1]]
+    with pytest.raises(ValueError, match="one value per joint of each robot"):
+        TeleopQP(sc.kins, sc.constraints, replace(sc.config, lambdas=bad))
