@@ -25,6 +25,7 @@ import drivers.can402.driver  # noqa: F401  (registers the can402 slave; python-
 import drivers.crtk_zenoh.driver  # noqa: F401  (registers the crtk_zenoh devices; zenoh is imported on use)
 from drivers.base import create
 from sim_backends import scripts as SC
+from sim_backends.operator import HAND_DAMPING_NS_M, HANDLE_MASS_KG
 from sim_backends.scenes import Scene, cuboid_planes
 
 from . import workcell as W
@@ -44,6 +45,8 @@ class SimOptions:
     quantization_m: float = 1e-6
     velocity_feedforward: bool = False
     hand_stiffness: float = 300.0
+    handle_mass: float = HANDLE_MASS_KG
+    hand_damping: float = HAND_DAMPING_NS_M
     tremor_rms_m: float = 0.0003
     hard_stop_margin_rad: float = 0.05
     hard_stop_margin_m: float = 0.005
@@ -193,6 +196,9 @@ class _Shifted:
     def hand(self, t):
         return self.op.hand(t - self.t0)
 
+    def hand_state(self, t):
+        return self.op.hand_state(t - self.t0)
+
     def buttons(self, t):
         return self.op.buttons(t - self.t0)
 
@@ -212,7 +218,8 @@ def _master(wc: W.Workcell, m: W.Master, plan, opt: SimOptions, t0: float, clock
                       events=[(t0 + te, f, v) for te, f, v in op.events], clock=clock)
     if dev.driver == "sim":
         return create("master", "sim", name=m.name, operator=_Shifted(plan.operator, t0),
-                      hand_stiffness=opt.hand_stiffness, clock=clock)
+                      hand_stiffness=opt.hand_stiffness, handle_mass=opt.handle_mass,
+                      hand_damping=opt.hand_damping, clock=clock)
     return create("master", dev.driver, name=m.name, **_real_device_args(wc, dev, clock))
 
 

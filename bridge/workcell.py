@@ -34,6 +34,7 @@ from drivers.can402 import settings as can402  # (registers the "can402" setting
 from drivers.can402.settings import CanSection
 from drivers.crtk_zenoh.settings import ZenohSection  # (registers the "crtk_zenoh" settings)
 from drivers.settings import Strict, fixed_length
+from sim_backends.operator import HAND_DAMPING_NS_M, HANDLE_MASS_KG
 from sim_backends.scripts import Script
 
 DURATION_MAX_S = 24 * 3600.0    # the longest run (file: duration_s; command line: --duration)
@@ -396,7 +397,12 @@ class SimSection(Strict):
     quantization_rad: Annotated[float, Field(ge=0.0, le=0.01)] = 1e-5
     quantization_m: Annotated[float, Field(ge=0.0, le=0.001)] = 1e-6
     velocity_feedforward: bool = False
-    hand_stiffness: Annotated[float, Field(ge=10.0, le=1e5, description="N/m")] = 300.0
+    hand_stiffness: Annotated[float, Field(ge=10.0, le=1e5, description="N/m, the operator's grip on a "
+                                           "simulated master's handle (a spring from the hand)")] = 300.0
+    handle_mass: Annotated[float, Field(gt=0.0, le=10.0, description="kg, the simulated handle's moving mass "
+                                        "(the force accelerates it; see sim_backends.operator)")] = HANDLE_MASS_KG
+    hand_damping: Annotated[float, Field(ge=0.0, le=1000.0, description="N s/m, the grip's damper, in "
+                                         "parallel with hand_stiffness")] = HAND_DAMPING_NS_M
     tremor_rms_m: Annotated[float, Field(ge=0.0, le=0.01)] = 0.0003
     hard_stop_margin_rad: Annotated[float, Field(ge=0.0, le=1.0)] = 0.05
     hard_stop_margin_m: Annotated[float, Field(ge=0.0, le=0.1)] = 0.005

@@ -15,8 +15,9 @@ Devices are built as ``bridge.assemble.build`` builds simulated ones, from the s
   ``state_command`` and ``hold``;
 - a master is a ``SimMaster`` held by the master's scripted operator (``[masters.operator]``, built
   with its pair's scale and registration and its robot's tool pose at the placement, as
-  ``assemble.build`` does) through the ``[sim] hand_stiffness`` spring: reported position =
-  hand + R F / k. It publishes ``measured_cp`` (ROS order x, y, z, w) and ``gripper/measured_js``
+  ``assemble.build`` does) through the ``[sim] hand_stiffness`` spring and ``hand_damping``
+  damper, a handle of mass ``handle_mass`` that the force accelerates (settling at hand + R F / k).
+  It publishes ``measured_cp`` (ROS order x, y, z, w) and ``gripper/measured_js``
   (one joint, the script's gripper, 0 rad unless scripted) every ROS period, ``operating_state``
   as a robot does, and the console's Joy keys (``clutch_key``,
   ``operator_present_key``, button ``joy_button`` = 1 while pressed / present) on change and at
@@ -81,18 +82,19 @@ from drivers.crtk_zenoh.settings import ZenohSection, arm_keys, master_keys
 from drivers.mock import EMULATED_HEARTBEAT_S, IDENTITY_QUATERNION
 from sim_backends import scripts as SC
 from sim_backends.inject import split_at
-from sim_backends.operator import ScriptedOperator, SimMaster
+from sim_backends.operator import HAND_DAMPING_NS_M, HANDLE_MASS_KG, ScriptedOperator, SimMaster
 from sim_backends.servo import SimSlave
 
 __all__ = ["HOMING_S", "WATCHDOG_S", "INJECT_KEY", "Injection", "parse_injection", "CrtkState", "Probe",
            "FakeArm", "FakeMaster", "FakeDvrk", "zenoh_config", "serving_endpoints"]
 
 HOMING_S = 0.1                 # s, is_busy after 'home'
-# The fake handle's inertia: the force acting on it follows the commanded wrench through a first-order
-# lag of this time constant. SimMaster's handle is massless (position = hand + R F / k at once); fed
-# over a network whose wrenches arrive bunched (two in one fake cycle after a scheduling delay), it
-# jumped by two force steps at once, 16.7 mm in 5 ms at a 200 Hz bridge, and tripped the bridge's
-# master jump gate (2 m/s) every second. A real MTM's handle and the hand holding it have mass.
+# The force acting on the fake handle follows the commanded wrench through a first-order lag of this
+# time constant. It was added when SimMaster's handle was massless (position = hand + R F / k at
+# once): fed over a network whose wrenches arrive bunched (two in one fake cycle after a scheduling
+# delay), that handle jumped by two force steps at once, 16.7 mm in 5 ms at a 200 Hz bridge, and
+# tripped the bridge's master jump gate (2 m/s) every second. SimMaster's handle now has mass
+# ([sim] handle_mass), which alone keeps a force step from moving it within a cycle; the lag stays.
 HANDLE_TAU_S = 0.02
 WATCHDOG_S = EMULATED_HEARTBEAT_S   # 30 ms, the dVRK FPGA watchdog
 STATE_PERIOD_S = 0.1           # operating_state and Joy: on change and at 10 Hz
@@ -667,6 +669,9 @@ class _Clock0:
     def hand(self, t):
         return self.op.hand(t - self.t0)
 
+    def hand_state(self, t):
+        return self.op.hand_state(t - self.t0)
+
     def buttons(self, t):
         return self.op.buttons(t - self.t0)
 
@@ -678,10 +683,12 @@ class FakeMaster(_Device):
     DATA_STREAMS = ("measured_cp", "gripper/measured_js")
 
     def __init__(self, name: str, settings, operator: ScriptedOperator, hand_stiffness: float,
-                 log: Callable[[str], None], probe_capacity: int = PROBE_CAPACITY):
+                 log: Callable[[str], None], probe_capacity: int = PROBE_CAPACITY, *,
+                 handle_mass: float = HANDLE_MASS_KG, hand_damping: float = HAND_DAMPING_NS_M):
         super().__init__(name, settings, log)
         self.operator = _Clock0(operator)
-        self.sim = SimMaster(name, self.operator, hand_stiffness=hand_stiffness, history_len=1)
+        self.sim = SimMaster(name, self.operator, hand_stiffness=hand_stiffness, history_len=1,
+                             handle_mass=handle_mass, hand_damping=hand_damping)
         self.sim.configure()
         self.sim.activate()
         self.keys = master_keys(settings)
@@ -969,7 +976,8 @@ class FakeDvrk:
                     "no button pressed (clutch released; operator_present 0 where the master has that key)")
             else:
                 op = plan.operator
-            self.masters.append(FakeMaster(m.name, m.device, op, opt.hand_stiffness, log, probe_capacity))
+            self.masters.append(FakeMaster(m.name, m.device, op, opt.hand_stiffness, log, probe_capacity,
+                                          handle_mass=opt.handle_mass, hand_damping=opt.hand_damping))
         self.devices: list[_Device] = [*self.arms, *self.masters]
         self._cycle_order: list[_Device] = [*self.masters, *self.arms]
         self.joys: dict[str, _Joy] = {}

@@ -7,9 +7,10 @@ the segment (so ``max_velocity`` etc. bound the Euclidean speed, acceleration an
 hence every axis too), DOF 1 the rotation angle towards the waypoint's orientation (slerp), with
 angular limits. All segments are planned at construction; ``hand(t)`` is a pure function of t.
 
-``SimMaster`` is the master handle held by that hand through a spring of stiffness ``hand_stiffness``:
-reported position = hand(t) + F / k, with F the force the master currently applies.
-Units: m, rad, s, N.
+``SimMaster`` is the master handle, a mass ``handle_mass`` held by that hand through a spring
+``hand_stiffness`` and a damper ``hand_damping``: m x'' = k (h - x) + c (h' - x') + R F, with F the
+force the master currently applies; integrated in closed form between reads and writes.
+Units: m, rad, s, N, kg.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from ruckig import InputParameter, Result, Ruckig, Trajectory
 
 from pydantic import Field
 
-from drivers.base import register
+from drivers.base import all_finite, register
 from drivers.mock import (
     DEFAULT_HISTORY_LEN,
     EMULATED_MAX_FORCE_N,
@@ -220,14 +221,35 @@ class ScriptedOperator:
         p, q = self.voluntary(t)
         return p + self.tremor(t), q
 
+    def hand_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``hand(t)`` and the hand's linear velocity: position (3,) m, velocity (3,) m/s (voluntary
+        motion from the ruckig profile plus the tremor's derivative), quaternion (4,)."""
+        i = bisect.bisect_right(self._starts, t) - 1
+        seg = self._segments[i] if i >= 0 else None
+        if seg is None:
+            p, v, q = self.start_position.copy(), np.zeros(3), self.orientation.copy()
+        elif t >= seg.t1 or seg.trajectory is None:
+            p, v, q = seg.p1.copy(), np.zeros(3), seg.q1.copy()
+        else:
+            (s, theta), (sd, _), _ = seg.trajectory.at_time(t - seg.t0)
+            q = slerp(seg.q0, seg.q1, theta / seg.angle) if seg.angle > 0.0 else seg.q1.copy()
+            p, v = seg.p0 + s * seg.direction, sd * seg.direction
+        if self.tremor_rms_m != 0.0:
+            w = 2.0 * math.pi * self._tremor_f
+            arg = w * t + self._tremor_phase
+            p = p + np.sum(self._tremor_amp * np.sin(arg), axis=1)
+            v = v + np.sum(self._tremor_amp * w * np.cos(arg), axis=1)
+        return p, v, q
+
     def buttons(self, t: float) -> ButtonState:
         """Clutch, operator presence and gripper (rad) at ``t`` s from the scripted events."""
         return self.buttons_script.state(t)
 
 
 class SimMasterSettings(DriverSettings):
-    """``driver = "sim"``: a handle held by the master's scripted ``operator`` through a spring
-    (``[sim] hand_stiffness``): the operator feels the forces and gives way to them."""
+    """``driver = "sim"``: a handle (``[sim] handle_mass``) held by the master's scripted ``operator``
+    through a spring and a damper (``[sim] hand_stiffness``, ``hand_damping``): the operator feels
+    the forces and gives way to them."""
 
     period_range_s: ClassVar[tuple[float, float]] = EMULATED_PERIOD_RANGE_S
     simulated: ClassVar[bool] = True
@@ -235,30 +257,180 @@ class SimMasterSettings(DriverSettings):
     max_force_n: Annotated[float, Field(gt=0.0, le=EMULATED_MAX_FORCE_N)] = EMULATED_MAX_FORCE_N
 
 
+# The handle held by a surgeon's hand (defaults of ``[sim]``). A real master's handle has mass: the
+# bridge's force accelerates it, it does not displace it within a cycle. With a massless handle
+# (position = hand + R F / k at once) the force of Eq. (7), whose damping term is computed from the
+# master's velocity estimate, moved the very position that estimate is made from in the same
+# cycle: an algebraic loop of gain eta_V k_v / k (10 N s/m x 305 1/s / 300 N/m = 1.02 at 1 kHz for
+# the infant pairs) that zig-zagged the master by 0.7 mm (1 ms) to 1.3 mm (2 ms) at the cycle rate
+# and made the commanded joint velocities alternate.
+# Chosen values (a plausible order of magnitude, not identified on a device or a surgeon):
+# - HANDLE_MASS_KG = 0.3: the moving mass the force acts on, an MTM-like gimbal and handle (a few
+#   hundred grams apparent at the grip) plus the fingers and part of the hand holding it.
+# - HAND_DAMPING_NS_M = 13.0: with the 300 N/m grip, natural frequency sqrt(k / m) = 31.6 rad/s
+#   (5.0 Hz) and damping ratio c / (2 sqrt(k m)) = 0.69: a relaxed but attentive grip that gives
+#   way to a push without ringing (overshoot 5 % to a force step, settled within 1 % in 0.25 s).
+#   Tremor (8-12 Hz, above the 5 Hz resonance) reaches the handle attenuated (0.72x at 10 Hz).
+HANDLE_MASS_KG = 0.3
+HAND_DAMPING_NS_M = 13.0
+HANDLE_MAX_STEP_S = 0.002   # s, longest closed-form step: the hand's acceleration is taken constant over one
+
+
+def _msd_transition(omega: float, zeta: float, dt: float) -> tuple[float, float, float, float]:
+    """State transition ``(p11, p12, p21, p22)`` over ``dt`` s of ``y'' + 2 zeta omega y' + omega^2 y = 0``:
+    ``y(dt) = p11 y0 + p12 y0'``, ``y'(dt) = p21 y0 + p22 y0'`` (exact; under-, critically and
+    over-damped alike: ``s = sin(w_d dt) / w_d``, ``dt`` or ``sinh(g dt) / g``)."""
+    sigma = zeta * omega
+    d = 1.0 - zeta * zeta
+    if d > 0.0:
+        wd = omega * math.sqrt(d)
+        decay = math.exp(-sigma * dt)
+        c, s = decay * math.cos(wd * dt), decay * math.sin(wd * dt) / wd
+    elif d == 0.0:
+        decay = math.exp(-sigma * dt)
+        c, s = decay, decay * dt
+    else:
+        g = omega * math.sqrt(-d)
+        if g * dt < 1.0:
+            decay = math.exp(-sigma * dt)
+            c, s = decay * math.cosh(g * dt), decay * math.sinh(g * dt) / g
+        else:   # the exponentials apart: cosh and sinh alone would overflow on a long gap
+            slow, fast = math.exp((g - sigma) * dt), math.exp(-(g + sigma) * dt)
+            c, s = 0.5 * (slow + fast), 0.5 * (slow - fast) / g
+    return c + sigma * s, s, -omega * omega * s, c - sigma * s
+
+
 @register("master", "sim", settings=SimMasterSettings)
 class SimMaster(EmulatedMaster):
-    """Master handle held by a ``ScriptedOperator``'s hand through a spring (``hand_stiffness`` N/m).
+    """Master handle of mass ``handle_mass`` (kg) held by a ``ScriptedOperator``'s hand through a
+    spring ``hand_stiffness`` (N/m) and a damper ``hand_damping`` (N s/m):
 
-    Reported position = hand(t) + R F / k, F (N) the force the master applies now (the last accepted
-    command while ENABLED, see ``EmulatedMaster``), given in the body frame as the contract says and
-    rotated into the base frame by the handle's orientation R: when the bridge pushes back, the
-    handle gives way and the force grows while the hand keeps going. The simulated handle has no
-    rotational compliance, so orientation is the hand's and torque is ignored. Buttons come from the
-    operator's events.
+        m x'' = k (h(t) - x) + c (h'(t) - x') + R F
+
+    with h the hand's position, x the handle's (the reported position), F (N) the force the master
+    applies (the last accepted command while ENABLED, see ``EmulatedMaster``), given in the body
+    frame as the contract says and rotated into the base frame by the handle's orientation R: when
+    the bridge pushes back, the handle is accelerated, gives way and settles at hand + R F / k
+    while the hand keeps going. The handle starts at rest relative to the hand (x = h, x' = h') at
+    the first read or write. Between reads and writes the force is held and the equation is
+    integrated in closed form in the handle's offset from the hand, e = x - h:
+    m e'' + c e' + k e = R F - m h'', with the hand's acceleration h'' taken constant over steps of
+    at most ``HANDLE_MAX_STEP_S`` (from the hand's velocity at both ends); so the state does not
+    depend on how reads are spaced and no spacing makes it unstable. A write first integrates up
+    to its time with the force held until then. Disable, pause and FAULT zero the force (the hand
+    then pulls the handle back); the handle's motion carries on through every state, clutch and
+    injected fault (a "stop" or "freeze" fault hides it, it does not stop it).
+    ``handle_mass = 0`` gives the massless handle of earlier versions (position = hand + R F / k at
+    once, ``hand_damping`` unused), kept for comparison: the bridge's force then moves the reported
+    position within the cycle. The simulated handle has no rotational compliance, so orientation is
+    the hand's and torque is ignored. Buttons come from the operator's events. The hand's velocity
+    is the operator's ``hand_state(t)``, or a central difference of ``hand(t)`` for an operator
+    without one.
     """
 
     def __init__(self, name: str, operator: ScriptedOperator, hand_stiffness: float = 300.0,
-                 clock: ConsumingClock | None = None, history_len: int = DEFAULT_HISTORY_LEN) -> None:
+                 clock: ConsumingClock | None = None, history_len: int = DEFAULT_HISTORY_LEN, *,
+                 handle_mass: float = HANDLE_MASS_KG, hand_damping: float = HAND_DAMPING_NS_M) -> None:
         super().__init__(name, clock, history_len)
         if not (math.isfinite(hand_stiffness) and hand_stiffness > 0.0):
             raise ValueError(f"hand_stiffness must be > 0 N/m, got {hand_stiffness!r}")
+        if not (math.isfinite(handle_mass) and handle_mass >= 0.0):
+            raise ValueError(f"handle_mass must be >= 0 kg, got {handle_mass!r}")
+        if not (math.isfinite(hand_damping) and hand_damping >= 0.0):
+            raise ValueError(f"hand_damping must be >= 0 N s/m, got {hand_damping!r}")
         self.operator = operator
         self.hand_stiffness = float(hand_stiffness)
+        self.handle_mass = float(handle_mass)
+        self.hand_damping = float(hand_damping)
+        k, m, c = self.hand_stiffness, self.handle_mass, self.hand_damping
+        self.omega = math.sqrt(k / m) if m > 0.0 else math.inf            # rad/s
+        self.damping_ratio = c / (2.0 * math.sqrt(k * m)) if m > 0.0 else math.inf
+        self._hand_state = getattr(operator, "hand_state", None) or self._hand_by_difference
+        self._t: float | None = None          # time the state refers to
+        self._h = np.zeros(3)                 # hand position, velocity and orientation at _t
+        self._hv = np.zeros(3)
+        self._q = np.array(IDENTITY_QUATERNION, dtype=float)
+        self._e = np.zeros(3)                 # handle minus hand, m, and its rate, m/s
+        self._ev = np.zeros(3)
+        self._phi: tuple[float, tuple[float, float, float, float]] | None = None   # (dt, transition)
+
+    def _hand_by_difference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h = 1e-5
+        p, q = self.operator.hand(t)
+        v = (np.asarray(self.operator.hand(t + h)[0], dtype=float)
+             - np.asarray(self.operator.hand(t - h)[0], dtype=float)) / (2.0 * h)
+        return np.asarray(p, dtype=float), v, np.asarray(q, dtype=float)
+
+    @property
+    def handle_offset(self) -> np.ndarray:
+        """Handle position minus hand position (3,) m at the last read or write (massive handle)."""
+        return self._e.copy()
+
+    @property
+    def handle_velocity(self) -> np.ndarray:
+        """Handle velocity (3,) m/s at the last read or write (massive handle)."""
+        return self._hv + self._ev
+
+    def _msd_phi(self, dt: float) -> tuple[float, float, float, float]:
+        cached = self._phi
+        if cached is not None and cached[0] == dt:
+            return cached[1]
+        phi = _msd_transition(self.omega, self.damping_ratio, dt)
+        self._phi = (dt, phi)
+        return phi
+
+    def _advance(self, now: float) -> None:
+        """Integrate the handle to ``now`` with the force acting until then (a massive handle)."""
+        if self.handle_mass == 0.0:
+            return
+        t = self._t
+        if t is None:       # at rest relative to the hand
+            self._start(now, *self._hand_state(now))
+            return
+        if not now > t:     # a repeated (or earlier) time: the state stays
+            return
+        k, m = self.hand_stiffness, self.handle_mass
+        force = self.applied_force
+        steps = max(1, math.ceil((now - t) / HANDLE_MAX_STEP_S - 1e-9))
+        dt = (now - t) / steps
+        p11, p12, p21, p22 = self._msd_phi(dt)
+        e, ev, h, hv, q = self._e, self._ev, self._h, self._hv, self._q
+        for i in range(steps):
+            h, hv1, q1 = self._hand_state(now if i == steps - 1 else t + (i + 1) * dt)
+            if not all_finite(h, hv1, q1):
+                self._start(now, h, hv1, q1)
+                return
+            # m e'' + c e' + k e = R F - m a, a = the hand's mean acceleration over the step
+            e_ss = (to_matrix(q) @ force - m * (hv1 - hv) / dt) / k
+            y = e - e_ss
+            e, ev = e_ss + p11 * y + p12 * ev, p21 * y + p22 * ev
+            hv, q = hv1, q1
+        self._h, self._hv, self._q, self._e, self._ev = h, hv, q, e, ev
+        self._t = now
+
+    def _start(self, now: float, h: np.ndarray, hv: np.ndarray, q: np.ndarray) -> None:
+        """The handle at rest relative to the hand at ``now``; a hand that is not finite there (a
+        script not started: ``fake_dvrk`` puts its time 0 at +inf) is reported as it is and the
+        handle starts again at the first finite one."""
+        self._h, self._hv, self._q = h, hv, q
+        self._e, self._ev = np.zeros(3), np.zeros(3)
+        self._t = now if all_finite(h, hv, q) else None
+
+    def on_read(self, now: float):
+        self._advance(now)
+        return super().on_read(now)
+
+    def on_write(self, now: float, command) -> None:
+        self._advance(now)   # the force held so far acts up to now; the new one from now on
+        super().on_write(now, command)
 
     def _pose(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        p, q = self.operator.hand(now)
-        # The command is a body-frame wrench (CRTK body/servo_cf): rotate it into the base frame.
-        return p + to_matrix(q) @ self.applied_force / self.hand_stiffness, q
+        if self.handle_mass == 0.0:   # massless: the spring's deflection under the current force
+            p, q = self.operator.hand(now)
+            # The command is a body-frame wrench (CRTK body/servo_cf): rotate it into the base frame.
+            return p + to_matrix(q) @ self.applied_force / self.hand_stiffness, q
+        self._advance(now)
+        return self._h + self._e, self._q.copy()
 
     def _buttons(self, now: float) -> ButtonState:
         return self.operator.buttons(now)

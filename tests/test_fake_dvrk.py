@@ -300,15 +300,18 @@ def test_body_servo_cf_moves_the_handle_by_f_over_k(fake):
     fake.state("MTMR", lambda m: m.state == "ENABLED", what="MTMR ENABLED")
     before = fake.next("MTMR/measured_cp", cdr.PoseStamped)
     F = np.array([2.0, -1.0, 3.0])
-    for _ in range(20):
-        fake.put("MTMR/body/servo_cf", cdr.WrenchStamped(_header(), F, np.zeros(3)))
-        time.sleep(0.002)
-    time.sleep(0.25)     # the handle's inertia: the force settles with a 20 ms time constant (HANDLE_TAU_S)
-    after = fake.next("MTMR/measured_cp", cdr.PoseStamped)
     x, y, z, w = before.orientation_xyzw
     R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    for _ in range(20):
+        fake.put("MTMR/body/servo_cf", cdr.WrenchStamped(_header(), F, np.zeros(3)))
+        time.sleep(0.002)
+    # the handle's mass (5 Hz, damping ratio 0.69 in the 300 N/m grip) and the 20 ms force lag
+    # (HANDLE_TAU_S): settled to 1 um about 0.5 s after the step
+    after = fake.next("MTMR/measured_cp", cdr.PoseStamped,
+                      lambda m: np.abs(m.position - before.position - R @ F / K_HAND).max() < 1e-6,
+                      what="the handle settled at R F / k")
     moved = after.position - before.position
     print(f"\nMTMR handle moved {1e3 * moved} mm for body force {F} N (expected {1e3 * R @ F / K_HAND} mm)")
     np.testing.assert_allclose(moved, R @ F / K_HAND, atol=1e-6)

@@ -3,6 +3,7 @@
 Everything here is computed from the simulated encoder readings (servo lag, one cycle of delay,
 quantization), as the paper computed its figures from the robots' encoders.
 """
+import dataclasses
 import json
 import math
 import pathlib
@@ -20,6 +21,7 @@ from bridge.teleop import Bridge, PairConfig, TeleopParams, TeleopState
 from controllers import constraints as C
 from controllers import quaternion as Q
 from sim_backends.operator import ScriptedOperator, SimMaster, Waypoint
+from bridge import assemble as A
 from bridge.assemble import SimOptions, build, hard_stops
 from bridge import workcell as W
 from sim_backends.scenes import dvrk_scene
@@ -63,7 +65,7 @@ def test_dvrk_beta_splits_the_final_tracking_errors(dvrk_runs, beta):
 
 def test_dvrk_low_priority_left_tool_cannot_reach_the_last_peg(dvrk_runs):
     closest = {b: _closest_to_last_peg_mm(r) for b, r in dvrk_runs.items()}
-    # measured here: 0.13 mm (0.99), 2.8 mm (0.5), 6.8 mm (0.01) from the peg's centre
+    # measured here: 0.12 mm (0.99), 2.7 mm (0.5), 6.8 mm (0.01) from the peg's centre
     assert closest[0.99] < 1.0                           # it gets there and pushes on
     assert closest[0.01] > 5.0                           # it does not get there
     assert closest[0.99] < closest[0.5] < closest[0.01]
@@ -144,7 +146,8 @@ def _wrist_into_limit(controller_margin: float = 0.0, opt: SimOptions | None = N
             wps = [Waypoint(np.zeros(3), hold_s=0.5), Waypoint(np.zeros(3), hold_s=WRIST_RUN_S, quaternion=turned)]
         op = ScriptedOperator(np.zeros(3), wps, orientation=r, tremor_rms_m=opt.tremor_rms_m, seed=10 + i,
                               events=[(0.0, "operator_present", True)], start_delay_s=t0 + 0.3)
-        masters.append(SimMaster(f"MTM{i}", op, hand_stiffness=opt.hand_stiffness, clock=clock))
+        masters.append(SimMaster(f"MTM{i}", op, hand_stiffness=opt.hand_stiffness, clock=clock,
+                                 handle_mass=opt.handle_mass, hand_damping=opt.hand_damping))
     pairs = [PairConfig(side, mst.name, i, scale=0.5, eta_f=350.0, eta_v=10.0, force_max=25.0)
              for i, (side, mst) in enumerate(zip(("left", "right"), masters))]
     b = Bridge(sc, slaves, masters, pairs, TeleopParams(period_s=0.001))
@@ -232,16 +235,66 @@ def test_infant_peg_transfer_on_the_daqp_solver():
     assert s["qp"]["failures"] == 0, s["qp"]
 
 
+AT_5MS = {"loop.period_s": 0.005, "teleop.master_timeout_s": 0.015, "teleop.slave_timeout_s": 0.015}
+
+
 def test_plain_vfi_leaks_through_the_entry_sphere_and_compensation_fixes_it():
     """Why the drift compensation exists: the plain discrete-time VFI lets the shaft drift out of
-    the entry sphere by a fraction of a millimetre (the paper measured 0.5 mm on hardware)."""
-    plain = run_scenario("infant-peg-transfer", {**INFANT_ONE_TRANSFER, "controller.drift_compensation": False},
+    the entry sphere (the paper measured 0.5 mm on hardware). At 5 ms, the longest period the
+    simulated devices serve: measured 1.45 / 1.79 mm beyond (plain), 0.000 / 0.004 mm (compensated).
+    At 1 ms it leaked 0.19 / 0.45 mm only while the massless master handle zig-zagged the commanded
+    joint velocities at the cycle rate; with the handle's mass the plain VFI holds there too."""
+    plain = run_scenario("infant-peg-transfer", {**INFANT_ONE_TRANSFER, **AT_5MS, "controller.drift_compensation": False},
                          duration=8.0)
-    comp = run_scenario("infant-peg-transfer", INFANT_ONE_TRANSFER, duration=8.0)
+    comp = run_scenario("infant-peg-transfer", {**INFANT_ONE_TRANSFER, **AT_5MS}, duration=8.0)
     worst = lambda r: max(r.summary["constraints"][f"{s}/entry_sphere"]["max_violation_mm"]  # noqa: E731
                           for s in ("left", "right"))
     assert worst(plain) > 0.1
     assert worst(comp) <= 0.05
+
+
+def _period_two_content(res):
+    """Per master, the mean of ``|x[k+1] - 2 x[k] + x[k-1]| / 4`` (m, worst axis) of the reported
+    master position over cycles where every pair follows (a zig-zag of amplitude A at the cycle
+    rate gives A; smooth motion about (2 pi f dt)^2 / 4 of its amplitude), and the lag-1
+    autocorrelation of each commanded joint velocity over the same cycles."""
+    rec = res.bridge.recorder
+    n = rec.n
+    following = (rec.state[:n] == TeleopState.FOLLOWING).all(axis=1)
+    x = rec.master_pos[:n]
+    zig = np.abs(x[2:] - 2.0 * x[1:-1] + x[:-2]).max(axis=2) / 4.0
+    zig = zig[following[2:] & following[1:-1] & following[:-2]].mean(axis=0)
+    qd = rec.qdot[:n][following]
+    ac = np.array([np.corrcoef(qd[1:, j], qd[:-1, j])[0, 1] for j in range(qd.shape[1])])
+    return zig, ac, int(following.sum())
+
+
+AT_2MS = {"loop.period_s": 0.002, "teleop.master_timeout_s": 0.006, "teleop.slave_timeout_s": 0.006}
+ZIGZAG_MAX_M = 1e-5      # 10 um; measured with the handle's mass 0.11 um (1 ms), 0.5 um (2 ms): the tremor
+
+
+@pytest.mark.parametrize("overrides", [{}, AT_2MS], ids=["1ms", "2ms"])
+def test_master_handle_does_not_zigzag_under_the_force_feedback(overrides):
+    """The simulated master handle has mass: the bridge's Eq. (7) force accelerates it. A massless
+    handle (position = hand + R F / k at once) closed an algebraic loop through the master's
+    velocity estimate (gain eta_V k_v / k = 1.02 at 1 kHz): the master zig-zagged at the cycle
+    rate by 0.6-0.7 mm (1 ms), 1.2-1.3 mm (2 ms) and the commanded joint velocities alternated
+    (lag-1 autocorrelation down to -0.99). Measured on these 3 s: zig-zag 0.11 / 0.12 um (1 ms),
+    0.45 / 0.50 um (2 ms); autocorrelation >= 0.995 on every joint."""
+    zig, ac, n = _period_two_content(run_scenario("infant-peg-transfer", overrides, duration=3.0))
+    assert n > 0.9 * 3.0 / overrides.get("loop.period_s", 0.001)
+    assert np.all(zig < ZIGZAG_MAX_M), zig
+    assert ac.min() > 0.5, ac.round(3)
+
+
+def test_a_massless_master_handle_would_zigzag(monkeypatch):
+    """The same measure on the massless handle (``handle_mass = 0``, the model before): it fails
+    (measured 0.60 / 0.71 mm, autocorrelation min -0.985, median -0.775)."""
+    sim_options = A.sim_options
+    monkeypatch.setattr(A, "sim_options", lambda wc: dataclasses.replace(sim_options(wc), handle_mass=0.0))
+    zig, ac, _ = _period_two_content(run_scenario("infant-peg-transfer", duration=3.0))
+    assert np.all(zig > 30 * ZIGZAG_MAX_M), zig
+    assert ac.min() < -0.5 and np.median(ac) < -0.5, ac.round(3)
 
 
 def test_cli_run_writes_summary_plots_and_events(tmp_path, capsys):

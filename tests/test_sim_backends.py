@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from drivers.base import MasterCommand, OperatingState, SlaveCommand, create
 from sim_backends.operator import ScriptedOperator, SimMaster, Waypoint
 from sim_backends.servo import SimSlave
+from controllers.quaternion import to_matrix
 
 DT = 0.001                       # s
 W = 2.0 * math.pi * 30.0         # rad/s, 30 Hz servo
@@ -252,10 +253,240 @@ def test_operator_events_script_buttons():
 
 
 # --- simulated master -------------------------------------------------------------------------
+# The handle: m x'' = k (h - x) + c (h' - x') + R F (sim_backends.operator.SimMaster). The numbers
+# below are the closed-form responses of a mass-spring-damper, written out here independently of
+# the model's state-transition form.
 
-def test_sim_master_spring_gives_way_to_commanded_force():
+K, M, C = 300.0, 0.3, 13.0                      # N/m, kg, N s/m: the [sim] defaults
+
+
+def test_sim_master_defaults_are_the_workcell_defaults():
+    from bridge.workcell import SimSection
+    m = SimMaster("mtm", operator())
+    sim = SimSection()
+    assert (m.hand_stiffness, m.handle_mass, m.hand_damping) == (K, M, C)
+    assert (sim.hand_stiffness, sim.handle_mass, sim.hand_damping) == (K, M, C)
+    assert m.omega == pytest.approx(31.6228, abs=1e-4) and m.damping_ratio == pytest.approx(0.6852, abs=1e-4)
+
+
+def _step_offset(t, c: float, a: float):
+    """Offset x - h (m) of a handle of the module's K and M and damper ``c``, at rest at the hand at
+    t = 0 when a constant force gives it the static deflection ``a`` (m), the hand still."""
+    t = np.asarray(t, dtype=float)
+    wn, zeta = math.sqrt(K / M), c / (2.0 * math.sqrt(K * M))
+    if zeta < 1.0:
+        wd = wn * math.sqrt(1.0 - zeta ** 2)
+        return a * (1.0 - np.exp(-zeta * wn * t) * (np.cos(wd * t) + zeta * wn / wd * np.sin(wd * t)))
+    if zeta == 1.0:
+        return a * (1.0 - (1.0 + wn * t) * np.exp(-wn * t))
+    r1, r2 = -wn * (zeta - math.sqrt(zeta ** 2 - 1.0)), -wn * (zeta + math.sqrt(zeta ** 2 - 1.0))
+    return a * (1.0 + (r2 * np.exp(r1 * t) - r1 * np.exp(r2 * t)) / (r1 - r2))
+
+
+@pytest.mark.parametrize("c", [C, 2.0 * math.sqrt(K * M), 40.0, 0.0])     # under-, critically, over-, undamped
+def test_sim_master_handle_step_response_matches_the_closed_form(c):
+    turn = [math.cos(0.4), 0.0, 0.0, math.sin(0.4)]                      # the handle turned 46 deg about z
+    op = ScriptedOperator([0.01, -0.02, 0.03], [], orientation=turn)
+    m = enabled(SimMaster("mtm", op, handle_mass=M, hand_damping=c))
+    body = np.array([3.0, -1.5, 0.6])                                    # N, body frame
+    base = np.array([3.0 * math.cos(0.8) + 1.5 * math.sin(0.8), 3.0 * math.sin(0.8) - 1.5 * math.cos(0.8), 0.6])
+    a = base / K                                                         # static deflection, m
+    t0 = 0.25
+    m.read(t0)
+    m.write(t0, MasterCommand(body, np.zeros(3), 1))
+    times = t0 + np.arange(1, 600) * DT
+    got = np.array([m.read(t).position for t in times]) - op.hand(0.0)[0]
+    want = np.outer(_step_offset(times - t0, c, 1.0), a)
+    np.testing.assert_allclose(got, want, atol=1e-12, rtol=0)
+    if c == C:   # independent numbers: peak overshoot 5.21 % at pi / w_d = 0.1366 s, 99 % by 0.25 s
+        x = got @ a / (a @ a)
+        assert x[0] == pytest.approx(0.5 * K / M * DT ** 2, rel=0.02)   # F / m: accelerated, not displaced
+        assert x.max() == pytest.approx(1.0521, abs=2e-4) and (times[x.argmax()] - t0) == pytest.approx(0.1364, abs=1e-3)
+        assert abs(x[(times - t0) >= 0.25] - 1.0).max() < 0.01
+
+
+def test_sim_master_handle_is_accelerated_not_displaced_by_a_force():
+    """The defect a massless handle had: the force moved the reported position within the cycle."""
+    op = ScriptedOperator([0.0, 0.0, 0.0], [])
+    heavy, massless = (enabled(SimMaster("mtm", op, handle_mass=mass)) for mass in (M, 0.0))
+    for m in (heavy, massless):
+        m.read(0.0)
+        m.write(0.0, MasterCommand(np.array([3.0, 0.0, 0.0]), np.zeros(3), 1))
+    assert massless.read(DT).position[0] == pytest.approx(0.01, abs=1e-15)          # F / k at once
+    assert heavy.read(DT).position[0] == pytest.approx(3.0 / M * DT ** 2 / 2, rel=0.02)   # 5 um
+    np.testing.assert_allclose(heavy.handle_velocity, [3.0 / M * DT, 0.0, 0.0], rtol=0.03)
+
+
+def _handle_track(reads, writes, op, **kw):
+    """Positions at ``reads`` (s) of a handle commanded ``writes`` ((t, body force)) in time order."""
+    m = enabled(SimMaster("mtm", op, **kw))
+    events = sorted([(t, 1, None) for t in reads] + [(t, 0, f) for t, f in writes], key=lambda e: (e[0], e[1]))
+    out, hb = {}, 0
+    for t, kind, f in events:
+        if kind:
+            out[t] = m.read(t).position
+        else:
+            hb += 1
+            m.write(t, MasterCommand(np.asarray(f, dtype=float), np.zeros(3), hb))
+    return m, np.array([out[t] for t in reads])
+
+
+def test_sim_master_handle_does_not_depend_on_the_read_spacing():
+    rng = np.random.default_rng(7)
+    writes = [(0.3, [2.0, 0.0, -1.0]), (0.45, [0.0, 1.5, 0.0]), (0.9, [-1.0, -1.0, 2.0]), (1.2, [0.0, 0.0, 0.0])]
+    check = [0.0, 0.3, 0.45, 0.6, 0.9, 1.2, 1.5]                         # read by every schedule
+    still = ScriptedOperator([0.0, 0.0, 0.0], [], orientation=[math.cos(0.3), math.sin(0.3), 0.0, 0.0])
+    moving = operator(tremor_rms_m=3e-4, seed=2)                          # waypoints and 8-12 Hz tremor
+    # moving: the hand's acceleration is taken constant over steps of at most 2 ms (0.3 um apart
+    # from 0.1 ms reads with this tremor, measured); still: exact
+    for op, tol in ((still, 1e-13), (moving, 1e-6)):
+        tracks = []
+        for spacing in (0.0005, 0.001, 0.002, 0.005, 0.05, "random"):
+            if spacing == "random":
+                reads = np.cumsum(rng.uniform(1e-4, 0.01, 400))
+                reads = reads[reads < 1.5]
+            else:
+                reads = np.arange(1, int(round(1.5 / spacing)) + 1) * spacing
+            reads = sorted(set(np.round(reads, 9)) | set(check))
+            _, pos = _handle_track(reads, writes, op)
+            tracks.append(pos[[reads.index(t) for t in check]])
+        for other in tracks[1:]:
+            np.testing.assert_allclose(other, tracks[0], atol=tol, rtol=0)
+    # with the hand still the force steps are superposed step responses, exactly
+    _, pos = _handle_track(check, writes, still)
+    R = to_matrix(still.orientation)
+    want = sum(np.outer(_step_offset(np.maximum(np.array(check) - t, 0.0), C, 1.0), R @ (np.asarray(f) - np.asarray(prev)) / K)
+               for (t, f), prev in zip(writes, [[0.0, 0.0, 0.0]] + [f for _, f in writes[:-1]]))
+    np.testing.assert_allclose(pos, want, atol=1e-13, rtol=0)
+
+
+def test_sim_master_handle_follows_the_hand_without_force():
+    """At rest at the hand at the first read (even mid-motion); without force it follows the hand,
+    lagging by m a / k while the hand accelerates, nothing at constant speed or at rest."""
+    op = operator(tremor_rms_m=0.0)
+    m = enabled(SimMaster("mtm", op))
+    t_first = 0.31                                                        # moving
+    p, v, q = op.hand_state(t_first)
+    assert np.linalg.norm(v) > 0.01
+    snap = m.read(t_first)
+    np.testing.assert_array_equal(snap.position, op.hand(t_first)[0])
+    np.testing.assert_array_equal(snap.orientation, op.hand(t_first)[1])
+    np.testing.assert_array_equal(m.handle_velocity, v)
+    lag = []
+    for k in range(1, int((op.duration + 1.0 - t_first) / DT)):
+        t = t_first + k * DT
+        lag.append(np.linalg.norm(m.read(t).position - op.hand(t)[0]))
+    assert max(lag) < 1.2 * M * op.max_acceleration / K                 # 0.5 mm at the 0.5 m/s^2 limit
+    assert max(lag) > 0.5 * M * op.max_acceleration / K
+    assert lag[-1] < 1e-9                                                 # at rest at the hand again
+    np.testing.assert_array_equal(m.read(op.duration + 2.0).orientation, op.hand(op.duration + 2.0)[1])
+
+
+def test_sim_master_hand_state_is_hand_and_its_derivative():
+    op = operator(tremor_rms_m=3e-4, seed=5)
+    h = 1e-6
+    for t in np.linspace(0.0, op.duration + 0.5, 97):
+        p, v, q = op.hand_state(t)
+        np.testing.assert_array_equal(p, op.hand(t)[0])
+        np.testing.assert_array_equal(q, op.hand(t)[1])
+        np.testing.assert_allclose(v, (op.hand(t + h)[0] - op.hand(t - h)[0]) / (2 * h), atol=1e-7, rtol=0)
+
+
+def test_sim_master_without_hand_state_takes_the_velocity_by_difference():
+    op = operator(tremor_rms_m=3e-4, seed=5)
+
+    class HandOnly:
+        hand, buttons = op.hand, op.buttons
+
+    times = np.arange(1, 1500) * DT
+    writes = [(0.4, [1.0, 2.0, 0.0]), (0.8, [0.0, 0.0, 0.0])]
+    _, a = _handle_track(times, writes, op)
+    _, b = _handle_track(times, writes, HandOnly())
+    np.testing.assert_allclose(a, b, atol=1e-10, rtol=0)
+
+
+def test_sim_master_force_stops_when_disabled_and_the_handle_comes_back():
+    op = ScriptedOperator([0.0, 0.01, 0.0], [], events=[(0.0, "operator_present", True)])
+    m = enabled(SimMaster("mtm", op))
+    m.read(0.0)
+    m.write(0.0, MasterCommand(np.array([3.0, 0.0, 0.0]), np.zeros(3), 1))
+    pushed = m.read(0.5).position - op.hand(0.5)[0]
+    np.testing.assert_allclose(pushed, [0.01, 0.0, 0.0], atol=1e-6)      # settled at F / k
+    m.request_state("disable")                                           # acts at the next read
+    first = m.read(0.5 + DT).position - op.hand(0.0)[0]
+    assert first[0] == pytest.approx(0.01, abs=1e-6)                     # no jump: the force is gone, the
+    np.testing.assert_array_equal(m.applied_force, np.zeros(3))          # handle is where it was
+    m.write(0.6, MasterCommand(np.array([3.0, 0.0, 0.0]), np.zeros(3), 2))   # ignored: DISABLED
+    np.testing.assert_allclose(m.read(1.5).position, op.hand(1.5)[0], atol=1e-9, rtol=0)
+    m.request_state("enable")
+    m.read(1.6)
+    m.write(1.6, MasterCommand(np.array([np.inf, 0.0, 0.0]), np.zeros(3), 3))   # rejected: zero wrench
+    np.testing.assert_allclose(m.read(2.0).position, op.hand(2.0)[0], atol=1e-12, rtol=0)
+    assert m.read(2.0).operator_present
+
+
+def test_sim_master_handle_moves_on_under_faults_and_pause():
+    """An injected "stop" or "freeze" hides the handle, a "nan" poisons the reading; the handle
+    moves on under all of them and under pause/resume, as an untouched twin does."""
+    op = operator(tremor_rms_m=3e-4)
+    twin, m = (enabled(SimMaster("mtm", op)) for _ in range(2))
+    m.inject("stop", at=0.3, duration=0.05)
+    m.inject("freeze", at=0.4, duration=0.05)
+    m.inject("nan", at=0.5, duration=0.05)
+    force = np.array([1.0, -2.0, 0.5])
+    for k in range(1000):
+        t = k * DT
+        if k == 700:
+            for dev in (twin, m):
+                dev.request_state("pause")
+        if k == 800:
+            for dev in (twin, m):
+                dev.request_state("resume")
+        a, b = twin.read(t), m.read(t)
+        if not (0.3 <= t < 0.55):
+            np.testing.assert_array_equal(b.position, a.position)
+        for dev in (twin, m):
+            dev.write(t, MasterCommand(force, np.zeros(3), k + 1))
+    assert b.state is OperatingState.ENABLED
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")   # sin(-inf)
+def test_sim_master_handle_starts_at_the_first_finite_hand():
+    """A hand that is not defined yet (fake_dvrk's script time before it starts is -inf: NaN
+    tremor) is reported as it is; the handle starts at rest at the first finite one."""
+    op = operator(tremor_rms_m=3e-4)
+
+    class Late:
+        t0 = math.inf
+
+        def hand_state(self, t):
+            return op.hand_state(t - self.t0)
+
+        def hand(self, t):
+            return op.hand(t - self.t0)
+
+        def buttons(self, t):
+            return op.buttons(t - self.t0)
+
+    late = Late()
+    m = enabled(SimMaster("mtm", late))
+    assert np.all(np.isnan(m.read(0.1).position))
+    m.write(0.1, MasterCommand(np.array([1.0, 0.0, 0.0]), np.zeros(3), 1))
+    assert np.all(np.isnan(m.read(0.2).position))
+    late.t0 = 0.25
+    np.testing.assert_array_equal(m.read(0.3).position, late.hand(0.3)[0])     # at the hand, at rest
+    twin = enabled(SimMaster("twin", op))                  # the same handle on script time, force from its start
+    twin.read(0.3 - 0.25)
+    twin.write(0.3 - 0.25, MasterCommand(np.array([1.0, 0.0, 0.0]), np.zeros(3), 1))
+    for t in (0.4, 1.0):
+        np.testing.assert_allclose(m.read(t).position, twin.read(t - 0.25).position, atol=1e-12, rtol=0)
+
+
+def test_massless_sim_master_spring_gives_way_to_commanded_force():
+    """``handle_mass = 0``: the massless handle of earlier versions (hand + R F / k at once), kept
+    for comparison (tests/test_scenarios.py shows what it did to the closed loop)."""
     op = operator(events=[(0.0, "operator_present", True)])
-    m = enabled(SimMaster("mtm", op, hand_stiffness=300.0))
+    m = enabled(SimMaster("mtm", op, hand_stiffness=300.0, handle_mass=0.0))
     force = np.array([3.0, -1.5, 0.6])                                   # N, master base frame
     m.read(0.0)
     for k in range(1, 500):
@@ -267,9 +498,9 @@ def test_sim_master_spring_gives_way_to_commanded_force():
     assert snap.operator_present
 
 
-def test_sim_master_without_force_follows_hand_and_rejects_nan():
+def test_massless_sim_master_without_force_follows_hand_and_rejects_nan():
     op = operator()
-    m = enabled(SimMaster("mtm", op))
+    m = enabled(SimMaster("mtm", op, handle_mass=0.0))
     m.read(0.0)
     m.write(0.0, MasterCommand(np.array([1.0, 0.0, 0.0])))
     m.write(0.001, MasterCommand(np.array([np.inf, 0.0, 0.0])))
@@ -277,6 +508,17 @@ def test_sim_master_without_force_follows_hand_and_rejects_nan():
     m.write(0.5, MasterCommand(np.array([1.0, 0.0, 0.0])))
     m.request_state("disable")
     np.testing.assert_array_equal(m.read(0.6).position, op.hand(0.6)[0])   # unpowered: no force
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(handle_mass=-0.1), "handle_mass must be >= 0 kg"),
+    (dict(handle_mass=math.nan), "handle_mass must be >= 0 kg"),
+    (dict(hand_damping=-1.0), "hand_damping must be >= 0 N s/m"),
+    (dict(hand_stiffness=0.0), "hand_stiffness must be > 0 N/m"),
+])
+def test_sim_master_rejects_bad_handle_parameters(kw, message):
+    with pytest.raises(ValueError, match=message):
+        SimMaster("mtm", operator(), **kw)
 
 
 def test_sim_master_fault_injection():
