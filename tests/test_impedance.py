@@ -210,3 +210,17 @@ def test_float_path_matches_the_vector_form_on_random_input():
             seen["lim"] += lim
         assert f is not imp.force and f.shape == (3,)
     assert min(seen.values()) > 50, seen
+
+
+@pytest.mark.parametrize("j", range(15))
+def test_inputs_whose_squares_overflow_are_refused_like_non_finite_ones(j):
+    """Two entries of 1e154 (squares 1e308, the sum of the 15 inputs' squares beyond the largest
+    double): refused like a NaN (zero force, last_valid False), whichever entry of the error,
+    the velocity or the rotation is the second. A sign flipped in the finiteness sum would let
+    the two squares cancel and pass such garbage on as a force."""
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT)
+    flat = np.zeros(15)
+    flat[6:] = np.eye(3).ravel()
+    flat[j] = flat[(j + 1) % 15] = 1e154
+    f = imp.compute(flat[0:3], flat[6:].reshape(3, 3), 1.0, flat[3:6])
+    assert not imp.last_valid and np.array_equal(f, np.zeros(3)), (j, f)
