@@ -1150,6 +1150,24 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
             f"heartbeat every quarter of it from a loop of period {T:g} s, so a late cycle or two would fault the "
             f"drives; give at least {shortest:g} s (20 ms and {can402.BRIDGE_WATCH_MIN_PERIODS} periods), or 0 for "
             "none", watch)
+    # a robot over several real buses: its SYNCs are split on the wire by the RPDOs queued ahead of
+    # each (the driver holds back every reading split by more than can.max_sync_skew_s)
+    limit = wc.can.max_sync_skew_s
+    for i, r in enumerate(wc.robots):
+        if r.device.driver != "can402" or limit <= 0.0:
+            continue
+        wire = {}
+        for b in wc.can.buses:
+            n = sum(1 for a in r.device.axes if a.bus == b.name)
+            if n and b.interface not in ("virtual", "loopback", "remote"):
+                wire[b.name] = n * can402.frame_bits(can402.RPDO_BYTES) / b.bitrate
+        if len(wire) > 1 and max(wire.values()) - min(wire.values()) > limit:
+            split = ", ".join(f"{name} {t * 1e3:.3f} ms" for name, t in wire.items())
+            err(f"robots[{i}].device.axes", f"robot {r.name!r}'s SYNCs would leave its buses "
+                f"{(max(wire.values()) - min(wire.values())) * 1e3:.3f} ms apart on the wire every cycle (the RPDOs "
+                f"ahead of each: {split}), more than can.max_sync_skew_s = {limit * 1e3:g} ms, so no joint reading "
+                "would ever be published: balance its axes over the buses (or raise can.max_sync_skew_s)",
+                f"{(max(wire.values()) - min(wire.values())) * 1e3:.3f} ms")
     for j, b in enumerate(wc.can.buses):
         load = can402.bus_load(b.name, b.bitrate, T, on_bus[b.name], wc.can.bridge_heartbeat_ms)
         if load.load > can402.BUS_LOAD_LIMIT:

@@ -1115,6 +1115,9 @@ def test_a_reading_whose_syncs_left_the_buses_apart_is_held_back_and_a_run_of_th
     _following(rig)
     b, dev = rig.b, rig.system.slaves[0]
     assert len(dev._link_axes) == 2 and rig.wc.can.max_sync_skew_s == 0.0005
+    taken = []                        # every notice the driver gives (the event log folds repeats)
+    take = dev.take_notices
+    dev.take_notices = lambda: taken.extend(out := take()) or out
     pauses = []
     _pause_before_second_bus(dev, pauses)
     seqs = []
@@ -1132,6 +1135,9 @@ def test_a_reading_whose_syncs_left_the_buses_apart_is_held_back_and_a_run_of_th
     pauses.extend([0.003, 0.0, 0.003, 0.0, 0.003, 0.0])  # three more, apart: the watchdog holds
     rig.cycle(6)
     assert dev.skewed_rounds == 4 and b.state is TeleopState.FOLLOWING
+    # one notice for the four (at most one every SKEW_NOTICE_INTERVAL_S: the event log folds a
+    # device's notices within a second, so more would hide its other notices)
+    assert len([m for m in taken if "held back" in m]) == 1, taken
     pauses.extend([0.003] * 10)
     rig.cycle(10)
     assert b.state is TeleopState.FAULT
@@ -1201,3 +1207,135 @@ def test_the_skew_counts_from_each_buss_sync_not_from_the_end_of_its_write(rig):
         rig.cycle()
         seqs.append(rig.b.slave_snaps[0].seq)
     assert dev.skewed_rounds == 1 and np.diff(seqs).tolist().count(0) == 1, seqs
+
+
+def _pump_bus(net, name, now):
+    """SimCanNetwork.pump for one bus only."""
+    bus, drives = net.buses[name], net.drives[name]
+    while (m := bus.recv(timeout=0.0)) is not None:
+        if m.is_error_frame or m.is_extended_id or m.is_remote_frame:
+            continue
+        for d in drives:
+            d.on_frame(m.arbitration_id, bytes(m.data), now)
+    for d in drives:
+        d.tick(now)
+
+
+def _pump_all_but(net, skip, now):
+    for name in net.buses:
+        if name != skip:
+            _pump_bus(net, name, now)
+
+
+def test_a_skewed_round_answered_late_is_held_back_too():
+    """A cycle whose SYNCs left 3 ms apart and whose late bus also answers late (a host pause, or
+    a lagging sim-can bus thread): the next read is incomplete, and the read after it is complete
+    but mixes rounds (one bus answering SYNC k+1, the other SYNC k). It is judged by the widest
+    skew since the last complete reading, so it is held back (a review found it published,
+    judged by cycle k+1's 2 us)."""
+    rig = Rig()
+    try:
+        _following(rig)
+        b, dev = rig.b, rig.system.slaves[0]
+        late_bus = dev._link_axes[1][0].name          # "left-b"
+        pauses = []
+        _pause_before_second_bus(dev, pauses)
+        seq0 = b.slave_snaps[0].seq
+
+        def t():
+            return 1.0 + rig.k * rig.dt
+
+        # cycle k: the second bus's SYNC leaves 3 ms after the first's (over the 0.5 ms limit)
+        b.read(rig.k, t()); b.update()
+        pauses.append(0.003)
+        b.write(); b.publish()
+        assert dev._sync_skew > 0.0029
+        _pump_all_but(rig.net, late_bus, t())         # the late bus's drives answer only later
+        rig.k += 1
+        # cycle k+1: the late bus's axes have not answered yet -> incomplete, nothing published
+        b.read(rig.k, t()); b.update()
+        assert b.slave_snaps[0].seq == seq0 + 1       # (the round before k, published normally)
+        seq1 = b.slave_snaps[0].seq
+        _pump_bus(rig.net, late_bus, t())             # now they answer SYNC k (sampled 3 ms late)
+        b.write(); b.publish()                        # cycle k+1's SYNCs: no pause, ~2 us apart
+        _pump_all_but(rig.net, late_bus, t())
+        rig.k += 1
+        # cycle k+2: first bus answered SYNC k+1, late bus SYNC k: complete, judged by cycle k+1's skew
+        b.read(rig.k, t())
+        published = b.slave_snaps[0].seq - seq1
+        # the round whose SYNCs left 3 ms apart was never held back:
+        assert dev.skewed_rounds == 1, (
+            f"the skewed round went out as a joint sample (skewed_rounds={dev.skewed_rounds}, "
+            f"{published} new sample at read k+2)")
+        assert published == 0
+    finally:
+        rig.close()
+
+
+def test_on_a_real_bus_each_syncs_instant_counts_the_rpdos_queued_ahead_of_it():
+    """SocketCAN (or any adapter): a bus's SYNC reaches the drives after the RPDOs written ahead
+    of it, 115 bit each (worst-case stuffing) at the bus's bitrate: 4 axes on one bus at 1 Mbit/s
+    are 0.46 ms, 3 on the other 0.345 ms. The simulated transports take a frame when written."""
+    data = _data()
+    for i, b in enumerate(data["can"]["buses"]):
+        b["interface"], b["channel"] = "socketcan", f"can{i}"
+    wc = W.parse(data, "infant-can.toml", base_dir=CONFIGS)
+    dev = A.build(wc).slaves[0]
+    per = {link.name: sum(1 for ax in dev.axes if ax.link is link) for link in dev.links.values()}
+    for name, n in per.items():
+        bitrate = next(b.bitrate for b in wc.can.buses if b.name == name)
+        assert dev._wire_s[name] == pytest.approx(n * S.frame_bits(S.RPDO_BYTES) / bitrate, rel=1e-12)
+    assert S.frame_bits(S.RPDO_BYTES) == 115 and sorted(per.values()) == [3, 4]
+    r = Rig()                       # virtual buses: no wire time
+    try:
+        assert set(r.system.slaves[0]._wire_s.values()) == {0.0}
+    finally:
+        r.close()
+
+
+def test_a_split_made_on_the_wire_is_held_back_whichever_bus_is_written_first(rig):
+    """The SYNC instants are the earliest and the latest over the buses, not the first and the
+    last written: the second bus written with no wire time, the first with 0.6 ms of RPDOs
+    ahead of its SYNC, are 0.6 ms apart (over the 0.5 ms limit): held back."""
+    _following(rig)
+    dev = rig.system.slaves[0]
+    dev._skew_clock = _SkewClock()
+    first_bus = dev._link_axes[0][0].name
+    dev._wire_s = {name: (0.0006 if name == first_bus else 0.0) for name in dev._wire_s}
+    seqs = []
+    for _ in range(3):
+        rig.cycle()
+        seqs.append(rig.b.slave_snaps[0].seq)
+    assert dev.skewed_rounds >= 2 and np.diff(seqs).tolist() == [0, 0], (dev.skewed_rounds, seqs)
+
+
+def _on_socketcan(data, left_a_axes):
+    """The buses on SocketCAN (can0..), the left arm's first ``left_a_axes`` axes on left-a and
+    the rest on left-b."""
+    for i, b in enumerate(data["can"]["buses"]):
+        b["interface"], b["channel"] = "socketcan", f"can{i}"
+    for j, ax in enumerate(data["robots"][0]["device"]["axes"]):
+        ax["bus"] = "left-a" if j < left_a_axes else "left-b"
+        ax["node"] = j + 1
+    return data
+
+
+def test_a_robot_whose_syncs_the_wire_splits_beyond_the_limit_is_refused_naming_it():
+    """6 axes on one real bus and 1 on the other (1 Mbit/s, no velocity PDO, so that the bus
+    load passes): the SYNCs leave 0.575 ms apart on the
+    wire every cycle, over can.max_sync_skew_s (0.5 ms): no reading would ever be published, so
+    the file is refused with the split per bus and what to do. 4 + 3 (the shipped split, 0.115
+    ms), a raised limit, or the simulated transports pass."""
+    with pytest.raises(W.ConfigError) as info:
+        W.parse(_on_socketcan(_data(velocity_pdo=False), 6), "run.toml", base_dir=CONFIGS)
+    msgs = [e.message for e in info.value.errors if e.path == "robots[0].device.axes"]
+    assert msgs and "0.575 ms apart on the wire" in msgs[0] and "left-a 0.690 ms, left-b 0.115 ms" in msgs[0], msgs
+    assert "balance its axes over the buses" in msgs[0]
+    W.parse(_on_socketcan(_data(velocity_pdo=False), 4), "run.toml", base_dir=CONFIGS)
+    raised = _on_socketcan(_data(velocity_pdo=False), 6)
+    raised["can"]["max_sync_skew_s"] = 0.001
+    W.parse(raised, "run.toml", base_dir=CONFIGS)
+    sim = _data(velocity_pdo=False)                                       # virtual buses: no wire split
+    for j, ax in enumerate(sim["robots"][0]["device"]["axes"]):
+        ax["bus"], ax["node"] = ("left-a" if j < 6 else "left-b"), j + 1
+    W.parse(sim, "run.toml", base_dir=CONFIGS)

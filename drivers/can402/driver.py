@@ -28,8 +28,8 @@ and the watchdogs keep going. A joint sample is published (new ``seq``, stamped 
 that took it: its arrival, within one period of the SYNC it answered) only when every axis
 answered, and not when that cycle's SYNCs left the robot's buses more than
 ``can.max_sync_skew_s`` apart (a host pause between two buses' writes: the axes were sampled at
-different times, in a pose the robot never held; counted in ``skewed_rounds``, with a
-notice); a TPDO that arrives late is taken in the next read.
+different times, in a pose the robot never held; counted in ``skewed_rounds``, with a notice
+at most every 10 s); a TPDO that arrives late is taken in the next read.
 
 Faults, latched until an explicit enable: a heartbeat missing beyond its axis's timeout or one
 that says the node left operational, an EMCY (code and error register decoded), a statusword
@@ -61,7 +61,7 @@ import numpy as np
 from drivers.base import DeviceStatus, OperatingState, SlaveCommand, SlaveDevice, SlaveSnapshot, register
 
 from . import protocol as P
-from .settings import Can402Axis, Can402Settings, CanBus, CanSection
+from .settings import RPDO_BYTES, Can402Axis, Can402Settings, CanBus, CanSection, frame_bits
 
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
 _HB_OPERATIONAL = bytes([P.HB_OPERATIONAL])      # the bridge's heartbeat frame's data
@@ -77,6 +77,7 @@ def _power_off(ax) -> int:
 _DEENERGIZED = (P.State.SWITCH_ON_DISABLED, P.State.READY_TO_SWITCH_ON, P.State.SWITCHED_ON,
                 P.State.NOT_READY_TO_SWITCH_ON, P.State.FAULT)
 PLAUSIBLE_SLACK_S = 0.005       # added to the time since the last sample in the speed plausibility bound
+SKEW_NOTICE_INTERVAL_S = 10.0   # s between two "joint reading held back" notices of a robot (with the count since)
 REMOTE_OPEN_TIMEOUT_S = 10.0    # a remote bus's connect, websocket upgrade and bus request
 # A remote bus's socket operations, once open: a peer that stops reading (hung, stopped, a
 # partition) fills the TCP buffers, and python-can-remote's blocking sendall (or a read of a
@@ -344,10 +345,19 @@ class Can402Slave(SlaveDevice):
         # complete readings held back since because that was more than can.max_sync_skew_s
         self._sync_skew = 0.0
         self.skewed_rounds = 0
+        self._skew_noticed: tuple[float, int] | None = None   # (when, skewed_rounds then) of the last notice
         # what the skew is measured with: none on python-can ``virtual`` buses only, which sim-can
         # serves in this process at the simulated instant of the cycle (no wire, no skew)
         self._skew_clock = None if all(link.spec.interface == "virtual" for link in self.links.values()) \
             else time.monotonic
+        # On a real bus (SocketCAN, a USB adapter) the write is not the wire: a bus's SYNC reaches
+        # the drives after the RPDOs queued ahead of it (about 115 us each at 1 Mbit/s), so an arm
+        # with more axes on one bus than the other is split by that much every cycle. Each bus's
+        # SYNC instant is its write plus that wire time (worst-case stuffing; an idle bus). The
+        # simulated transports take a frame when it is written (loopback: its send stamp).
+        self._wire_s = {link.name: 0.0 if link.spec.interface in ("virtual", "loopback", "remote") else
+                        sum(1 for ax in self.axes if ax.link is link) * frame_bits(RPDO_BYTES) / link.spec.bitrate
+                        for link in self.links.values()}
         self._write_t = 0.0
         self._stamp = 0.0
         self._seq = 0
@@ -726,7 +736,7 @@ class Can402Slave(SlaveDevice):
         if beat:
             self._hb_next = now + self._hb_period
         self._failed_links.clear()
-        first = last = None            # when the first and the last bus's SYNC left (monotonic)
+        first = last = None            # the earliest and the latest bus's SYNC instant (monotonic)
         for link, axes in self._link_axes:
             at = None                  # the axis being sent; "sync", "flush" after them (for the message)
             try:
@@ -737,9 +747,9 @@ class Can402Slave(SlaveDevice):
                 at = "sync"
                 link.send(P.SYNC_ID, b"")
                 if self._skew_clock is not None:   # the SYNC's instant (a loopback frame's stamp)
-                    last = self._skew_clock()
-                    if first is None:
-                        first = last
+                    at_s = self._skew_clock() + self._wire_s[link.name]
+                    first = at_s if first is None else min(first, at_s)
+                    last = at_s if last is None else max(last, at_s)
                 self.syncs_sent += 1
                 if beat:
                     at = "heartbeat"
@@ -764,7 +774,9 @@ class Can402Slave(SlaveDevice):
             self._watch_armed = True   # every bus had its heartbeat: the walk may energize the drives
         self._syncs += 1
         self._sync_t = now
-        self._sync_skew = 0.0 if first is None else last - first
+        # the widest split of any round not yet resolved into a complete reading: a late answer
+        # to a skewed round is judged by that round's skew, not by the next cycle's
+        self._sync_skew = max(self._sync_skew, 0.0 if first is None else last - first)
 
     # ------------------------------------------------------------------ the loop
     def on_read(self, now: float) -> SlaveSnapshot:
@@ -780,8 +792,10 @@ class Can402Slave(SlaveDevice):
                 ax.sample_t = None
         self._poll(now)
         complete = self._resolve(now)
-        if complete and self._skewed():
-            complete = False
+        if complete:
+            held = self._skewed(now)
+            self._sync_skew = 0.0
+            complete = not held
         if complete:
             pos = np.fromiter((ax.to_si(ax.position) for ax in self.axes), float, self.n_joints)
             stamp = now
@@ -811,18 +825,24 @@ class Can402Slave(SlaveDevice):
         return SlaveSnapshot(self._stamp, self._position.copy(), self._velocity.copy(), self._state(), True,
                              self._seq)
 
-    def _skewed(self) -> bool:
-        """The complete reading now answers SYNCs that left the robot's buses more than
-        ``can.max_sync_skew_s`` apart (a host pause between two buses' writes): its axes were
+    def _skewed(self, now: float) -> bool:
+        """The complete reading now may answer SYNCs that left the robot's buses more than
+        ``can.max_sync_skew_s`` apart (the widest split since the last complete reading: a host
+        pause between two buses' writes, or the RPDOs ahead of one bus's SYNC): its axes were
         sampled at different times, in a pose the robot never held. Such a reading is held back
-        and counted, with a notice (the bridge's event log folds repeats), and the last sample
-        stays."""
+        and counted, and the last sample stays. A notice says so at the first one and then at most
+        every ``SKEW_NOTICE_INTERVAL_S`` with the count since (the bridge's event log folds a
+        device's notices within a second: more would hide its other notices)."""
         limit = self.can.max_sync_skew_s
         if limit <= 0.0 or self._sync_skew <= limit:
             return False
         self.skewed_rounds += 1
-        self._notices.append(f"joint reading held back: the last SYNCs left the buses {self._sync_skew * 1e3:.2f} ms "
-                             f"apart (limit {limit * 1e3:.2f} ms)")
+        last = self._skew_noticed
+        if last is None or now - last[0] >= SKEW_NOTICE_INTERVAL_S:
+            since = "" if last is None else f"; {self.skewed_rounds - last[1]} held back since the last notice"
+            self._skew_noticed = (now, self.skewed_rounds)
+            self._notices.append(f"joint reading held back: its SYNCs left the buses {self._sync_skew * 1e3:.2f} ms "
+                                 f"apart (limit {limit * 1e3:.2f} ms){since}")
         return True
 
     def _state(self) -> OperatingState:
