@@ -399,7 +399,7 @@ class SimSection(Strict):
     velocity_feedforward: bool = False
     hand_stiffness: Annotated[float, Field(ge=10.0, le=1e5, description="N/m, the operator's grip on a "
                                            "simulated master's handle (a spring from the hand)")] = 300.0
-    handle_mass: Annotated[float, Field(gt=0.0, le=10.0, description="kg, the simulated handle's moving mass "
+    handle_mass: Annotated[float, Field(ge=0.01, le=10.0, description="kg, the simulated handle's moving mass "
                                         "(the force accelerates it; see sim_backends.operator)")] = HANDLE_MASS_KG
     hand_damping: Annotated[float, Field(ge=0.0, le=1000.0, description="N s/m, the grip's damper, in "
                                          "parallel with hand_stiffness")] = HAND_DAMPING_NS_M

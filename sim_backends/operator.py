@@ -274,6 +274,7 @@ class SimMasterSettings(DriverSettings):
 HANDLE_MASS_KG = 0.3
 HAND_DAMPING_NS_M = 13.0
 HANDLE_MAX_STEP_S = 0.002   # s, longest closed-form step: the hand's acceleration is taken constant over one
+HANDLE_RESTART_GAP_S = 2.0  # s without a read or write after which the handle restarts settled (8x its 0.25 s)
 
 
 def _msd_transition(omega: float, zeta: float, dt: float) -> tuple[float, float, float, float]:
@@ -391,6 +392,14 @@ class SimMaster(EmulatedMaster):
             return
         k, m = self.hand_stiffness, self.handle_mass
         force = self.applied_force
+        if now - t > HANDLE_RESTART_GAP_S:
+            # long settled (the default grip within 1 % in 0.25 s): start again at rest relative to
+            # the hand, deflected by the force held, instead of stepping through the whole gap
+            h, hv, q = self._hand_state(now)
+            self._start(now, h, hv, q)
+            if self._t is not None:
+                self._e = to_matrix(q) @ force / k
+            return
         steps = max(1, math.ceil((now - t) / HANDLE_MAX_STEP_S - 1e-9))
         dt = (now - t) / steps
         p11, p12, p21, p22 = self._msd_phi(dt)
@@ -400,11 +409,17 @@ class SimMaster(EmulatedMaster):
             if not all_finite(h, hv1, q1):
                 self._start(now, h, hv1, q1)
                 return
-            # m e'' + c e' + k e = R F - m a, a = the hand's mean acceleration over the step
-            e_ss = (to_matrix(q) @ force - m * (hv1 - hv) / dt) / k
+            # m e'' + c e' + k e = R F - m a, a = the hand's mean acceleration over the step, R the
+            # mean of the step's two orientations (the force's direction turns with the handle)
+            e_ss = (0.5 * (to_matrix(q) + to_matrix(q1)) @ force - m * (hv1 - hv) / dt) / k
             y = e - e_ss
             e, ev = e_ss + p11 * y + p12 * ev, p21 * y + p22 * ev
             hv, q = hv1, q1
+        if not all_finite(e, ev):
+            # a force that passed the command checks but overflowed once rotated (near 1.8e308):
+            # the handle starts again rather than keep a NaN state for ever
+            self._start(now, h, hv, q)
+            return
         self._h, self._hv, self._q, self._e, self._ev = h, hv, q, e, ev
         self._t = now
 

@@ -58,6 +58,8 @@ from sim_backends.can_loopback import LoopbackServerBus
 from sim_backends.inject import split_at
 from sim_backends.servo import servo_step
 
+STAMP_WINDOW_S = 0.1   # s: a loopback frame's send stamp older than this (or ahead of now) is not used
+
 _OBJECT_SIZE = {P.CONTROLWORD: 2, P.STATUSWORD: 2, P.MODES_OF_OPERATION: 1, P.MODES_DISPLAY: 1,
                 P.POSITION_ACTUAL: 4, P.VELOCITY_ACTUAL: 4, P.TARGET_POSITION: 4, 0x6065: 4,
                 P.HEARTBEAT_PRODUCER: 2, P.HEARTBEAT_CONSUMER: 4, P.ABORT_CONNECTION: 2, P.ERROR_BEHAVIOUR: 1}
@@ -480,8 +482,10 @@ class SimCanNetwork:
         # wire. The receive time instead is when this bus's thread got to it, which on a loaded
         # machine lags by milliseconds, differently on each bus: an arm's axes on two buses would
         # sample and follow their targets on different time bases (a reading that no one
-        # configuration of the arm had). Unstamped frames (0), stamps ahead of now or older than
-        # the drives' last SYNC fall back to the receive time.
+        # configuration of the arm had). A frame is taken at its stamp only if that lies within
+        # the last STAMP_WINDOW_S before now (an unstamped frame, 0, a foreign client's clock, a
+        # stamp ahead of now or garbage: the receive time), and never before the drives' last SYNC
+        # (a stamp older than that is taken at the last SYNC's instant: a servo step of 0 s).
         stamped = isinstance(bus, LoopbackServerBus)
         while not stop.is_set():
             now = time.monotonic()
@@ -506,7 +510,7 @@ class SimCanNetwork:
                     if not (m.is_error_frame or m.is_extended_id or m.is_remote_frame):
                         data = bytes(m.data)
                         at = now
-                        if stamped and 0.0 < m.timestamp <= now:
+                        if stamped and now - STAMP_WINDOW_S <= m.timestamp <= now:
                             at = max(m.timestamp, max((d.sync_t for d in drives if d.sync_t is not None),
                                                       default=m.timestamp))
                         for d in drives:

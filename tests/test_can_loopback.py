@@ -605,3 +605,50 @@ def test_a_sync_is_taken_at_its_send_time_not_when_sim_cans_bus_thread_gets_to_i
         stop.set()
         th.join(3.0)
         net.close()
+
+
+def test_a_sync_stamp_that_is_garbage_or_off_the_window_is_taken_at_its_receive_time():
+    """A client's SYNC stamped subnormal (a foreign clock's 'zero'), NaN, +-inf, negative, 1e300,
+    or more than 0.1 s old is taken when sim-can receives it; the drive's SYNC time only moves
+    forward and its servo stays finite. (A first SYNC stamped 5e-324 had made the next integrate
+    about 45 000 s: the drive jumped to its target.)"""
+    import math
+    from sim_backends.sim_can import SimCanNetwork, SimDrive
+
+    port = free_ports(1)[0]
+    srv = LoopbackServerBus(port, "a")
+    d = SimDrive(1, position=0, bandwidth_hz=30.0)
+    d.state = P.State.OPERATION_ENABLED
+    d.od[(P.TARGET_POSITION, 0)] = 100_000
+    net = SimCanNetwork({"a": srv}, [("a", d)])
+    stop = threading.Event()
+    th = threading.Thread(target=net.run_forever, args=(stop,), daemon=True)
+    th.start()
+    c = socket.create_connection(("127.0.0.1", port))
+    try:
+        c.sendall(L.HELLO)
+        got = b""
+        while len(got) < len(L.HELLO):
+            got += c.recv(64)
+        prev = None
+        for stamp in (5e-324, math.nan, math.inf, -math.inf, -1.0, 1e300, "old", "now"):
+            n = d.syncs
+            t_send = time.monotonic()
+            value = t_send - 1.0 if stamp == "old" else t_send if stamp == "now" else stamp
+            c.sendall(L.FRAME.pack(value, P.SYNC_ID, 0, bytes(8)))
+            t_end = time.monotonic() + 2.0
+            while d.syncs == n and time.monotonic() < t_end:
+                time.sleep(0.0005)
+            assert d.syncs == n + 1, stamp
+            if stamp == "now":
+                assert d.sync_t == value
+            else:
+                assert t_send <= d.sync_t <= time.monotonic(), (stamp, d.sync_t - t_send)
+            assert prev is None or d.sync_t >= prev
+            assert math.isfinite(d.q) and math.isfinite(d.qd) and abs(d.q) < 100_000, (stamp, d.q)
+            prev = d.sync_t
+    finally:
+        c.close()
+        stop.set()
+        th.join(3.0)
+        net.close()

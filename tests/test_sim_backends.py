@@ -529,3 +529,60 @@ def test_sim_master_fault_injection():
     assert np.all(np.isnan(a.position)) and np.all(np.isfinite(b.position))
     c, d = m.read(0.5), m.read(0.9)
     assert c.stamp == d.stamp == 0.4 and c.seq == d.seq == b.seq
+
+
+def test_sim_master_handle_pushed_on_a_turning_hand_matches_a_fine_integration():
+    """A body-frame force on a handle whose hand turns 90 deg about z in about a second: the
+    force's direction turns with it. The closed-form steps (reads 1 ms apart) against RK4 at
+    10 us of m x'' = k (h - x) + c (h' - x') + R(t) F: within 0.5 um (with R taken at each
+    step's start instead of its mean, a review measured 3.4-5.1 um)."""
+    quarter = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]
+    op = ScriptedOperator([0.0, 0.0, 0.0], [Waypoint(np.zeros(3), hold_s=0.0, quaternion=quarter)])
+    m = enabled(SimMaster("mtm", op, handle_mass=M, hand_damping=C))
+    body = np.array([2.0, 0.0, 0.0])
+    m.read(0.0)
+    m.write(0.0, MasterCommand(body, np.zeros(3), 1))
+    t_end = 1.2
+    got = None
+    for t in np.arange(1, int(t_end / DT) + 1) * DT:
+        got = m.read(t).position
+
+    def accel(t, x, v):
+        h, hv, q = op.hand_state(t)
+        return (K * (h - x) + C * (hv - v) + to_matrix(q) @ body) / M
+
+    x, v, h = np.zeros(3), np.zeros(3), 1e-5
+    for i in range(int(round(t_end / h))):
+        t = i * h
+        k1x, k1v = v, accel(t, x, v)
+        k2x, k2v = v + 0.5 * h * k1v, accel(t + 0.5 * h, x + 0.5 * h * k1x, v + 0.5 * h * k1v)
+        k3x, k3v = v + 0.5 * h * k2v, accel(t + 0.5 * h, x + 0.5 * h * k2x, v + 0.5 * h * k2v)
+        k4x, k4v = v + h * k3v, accel(t + h, x + h * k3x, v + h * k3v)
+        x, v = x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x), v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    assert np.abs(op.hand_state(0.5)[2] - op.hand_state(0.0)[2]).max() > 0.1      # it did turn
+    np.testing.assert_allclose(got, x, atol=5e-7, rtol=0)
+
+
+def test_sim_master_handle_restarts_settled_after_a_long_gap_and_never_keeps_a_nan():
+    """A read 60 s after the last: the handle is settled at the hand plus R F / k (no stepping
+    through the gap). A finite force that overflows once rotated (1.7e308 per axis) does not
+    leave the handle NaN for ever: once the force is zeroed it follows the hand again."""
+    op = ScriptedOperator([0.01, 0.0, 0.0], [])
+    m = enabled(SimMaster("mtm", op, handle_mass=M, hand_damping=C))
+    m.read(0.0)
+    m.write(0.0, MasterCommand(np.array([3.0, 0.0, 0.0]), np.zeros(3), 1))
+    m.read(0.001)
+    np.testing.assert_allclose(m.read(60.0).position, [0.01 + 3.0 / K, 0.0, 0.0], atol=1e-15, rtol=0)
+    u = np.array([1.0, -1.0, 1.0]) / math.sqrt(3.0)            # an orientation taking u onto base x
+    axis = np.cross(u, [1.0, 0.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    ang = math.acos(u[0])
+    q = [math.cos(ang / 2), *(math.sin(ang / 2) * axis)]
+    m2 = enabled(SimMaster("mtm", ScriptedOperator([0.0, 0.0, 0.0], [], orientation=q), handle_mass=M))
+    m2.read(0.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        m2.write(0.0, MasterCommand(np.array([1.7e308, -1.7e308, 1.7e308]), np.zeros(3), 1))
+        m2.read(0.001)
+        m2.write(0.001, MasterCommand(np.zeros(3), np.zeros(3), 2))
+        p = m2.read(0.5).position
+    assert np.all(np.isfinite(p)) and np.abs(p).max() < 1e-9, p
