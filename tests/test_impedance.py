@@ -224,3 +224,25 @@ def test_inputs_whose_squares_overflow_are_refused_like_non_finite_ones(j):
     flat[j] = flat[(j + 1) % 15] = 1e154
     f = imp.compute(flat[0:3], flat[6:].reshape(3, 3), 1.0, flat[3:6])
     assert not imp.last_valid and np.array_equal(f, np.zeros(3)), (j, f)
+
+
+def test_a_rotation_with_zeros_on_its_diagonal_is_a_valid_input():
+    """The cyclic permutation (a proper rotation, 120 deg about (1, 1, 1)) has exact zeros on its
+    diagonal: a valid input, the force is eta_f R e / scale (a finiteness test that divided an
+    entry by itself would have refused it as NaN)."""
+    R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    imp = MasterImpedance(eta_f=100.0, eta_v=10.0, dt=DT)
+    f = _settled(imp, np.array([0.001, -0.002, 0.003]), R, 0.5, Z)
+    assert imp.last_valid
+    np.testing.assert_allclose(f, 200.0 * (R @ [0.001, -0.002, 0.003]), atol=1e-12)
+
+
+def test_zero_clears_the_saturation_and_rate_limit_flags():
+    """After a saturated, rate-limited step, ``zero()`` outputs zero and reports neither flag
+    (they describe the output, which is now exactly zero)."""
+    imp = MasterImpedance(eta_f=350.0, eta_v=10.0, dt=DT, force_max=10.0, rate_max=500.0)
+    imp.compute(np.array([0.1, 0.0, 0.0]), np.eye(3), 1.0, Z)   # 35 N asked: saturated, and a jump
+    assert imp.saturated and imp.rate_limited
+    imp.zero()
+    assert imp.saturated is False and imp.rate_limited is False
