@@ -276,14 +276,21 @@ class Probe:
         self._rows[self.count % self.capacity] = values
         self.count += 1
 
+    def snapshot(self) -> tuple[int, tuple[np.ndarray, ...]]:
+        """(count, the held columns oldest row first, copies), both from one reading of the count:
+        a probe that a zenoh callback thread fills may gain rows meanwhile (``add`` writes a row
+        before it counts it, so the rows up to that count are complete)."""
+        n = self.count
+        if n <= self.capacity:
+            rows = self._rows[:n]
+        else:
+            i = n % self.capacity
+            rows = np.concatenate((self._rows[i:], self._rows[:i]))
+        return n, tuple(rows[:, j].copy() for j in range(rows.shape[1]))
+
     def values(self) -> tuple[np.ndarray, ...]:
         """The held columns, oldest row first (copies)."""
-        if self.count <= self.capacity:
-            rows = self._rows[:self.count]
-        else:
-            i = self.count % self.capacity
-            rows = np.concatenate((self._rows[i:], self._rows[:i]))
-        return tuple(rows[:, j].copy() for j in range(rows.shape[1]))
+        return self.snapshot()[1]
 
 
 def source_stamp(header: cdr.Header) -> float:
@@ -1217,8 +1224,8 @@ class FakeDvrk:
             if raw:
                 entry["arrival_s"], entry["stamp_s"], entry["source_s"] = (arrival.tolist(), stamp.tolist(),
                                                                            source.tolist())
-            arrival, stamp, source = a.arrival_probe.values()
-            entry["delivered"] = {"count": a.arrival_probe.count,
+            delivered, (arrival, stamp, source) = a.arrival_probe.snapshot()   # filled by a zenoh callback
+            entry["delivered"] = {"count": delivered,
                                   "from_master_sample_us": _percentiles_us((arrival - source)[source > 0.0]),
                                   "note": "arrival = time.time() when zenoh delivered it (a callback that reads "
                                           "only the header)"}
