@@ -1216,8 +1216,8 @@ class FakeDvrk:
         out["ignored_injections"] = dict(self._ignored_injections)
         probe: dict = {"servo_jp": {}, "measured_cp": {}}
         for a in self.arms:
-            arrival, stamp, source = a.probe.values()
-            entry = {"count": a.probe.count, "one_way_us": _percentiles_us((arrival - stamp)[stamp > 0.0]),
+            polled, (arrival, stamp, source) = a.probe.snapshot()
+            entry = {"count": polled, "one_way_us": _percentiles_us((arrival - stamp)[stamp > 0.0]),
                      "from_master_sample_us": _percentiles_us((arrival - source)[source > 0.0]),
                      "note": "arrival = time.time() when the loop polled it (up to one loop period late); "
                              "from_master_sample: arrival - the measured_cp stamp a latency_probe bridge names"}
@@ -1233,8 +1233,8 @@ class FakeDvrk:
                 entry["delivered"].update(arrival_s=arrival.tolist(), stamp_s=stamp.tolist(), source_s=source.tolist())
             probe["servo_jp"][a.full_namespace] = entry
         for m in self.masters:
-            stamp, put = m.probe.values()
-            entry = {"count": m.probe.count, "stamp_to_put_us": _percentiles_us(put - stamp),
+            puts, (stamp, put) = m.probe.snapshot()
+            entry = {"count": puts, "stamp_to_put_us": _percentiles_us(put - stamp),
                      "note": "stamp = time.time() at the start of the cycle; put_s = when its put returned"}
             if len(stamp) > 1:
                 entry["interval_us"] = _percentiles_us(np.diff(stamp))
