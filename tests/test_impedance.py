@@ -246,3 +246,17 @@ def test_zero_clears_the_saturation_and_rate_limit_flags():
     assert imp.saturated and imp.rate_limited
     imp.zero()
     assert imp.saturated is False and imp.rate_limited is False
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"eta_f": -1.0}, "eta_f must be finite and >= 0, got -1.0"),
+    ({"eta_v": float("nan")}, "eta_v must be finite and >= 0, got nan"),
+    ({"dt": 0.0}, "dt must be finite and > 0, got 0.0"),
+    ({"force_max": float("inf")}, "force_max must be finite and > 0, got inf"),
+    ({"rate_max": -5.0}, "rate_max must be finite and > 0, got -5.0"),
+])
+def test_a_bad_gain_or_limit_is_an_error_naming_it_and_its_value(kw, message):
+    args = {"eta_f": 100.0, "eta_v": 10.0, "dt": DT, **kw}
+    with pytest.raises(ValueError) as info:
+        MasterImpedance(**args)
+    assert str(info.value) == message
