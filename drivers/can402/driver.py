@@ -61,7 +61,7 @@ import numpy as np
 from drivers.base import DeviceStatus, OperatingState, SlaveCommand, SlaveDevice, SlaveSnapshot, register
 
 from . import protocol as P
-from .settings import RPDO_BYTES, Can402Axis, Can402Settings, CanBus, CanSection, frame_bits
+from .settings import RPDO_BYTES, SIMULATED_INTERFACES, Can402Axis, Can402Settings, CanBus, CanSection, frame_bits
 
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
 _HB_OPERATIONAL = bytes([P.HB_OPERATIONAL])      # the bridge's heartbeat frame's data
@@ -355,7 +355,7 @@ class Can402Slave(SlaveDevice):
         # with more axes on one bus than the other is split by that much every cycle. Each bus's
         # SYNC instant is its write plus that wire time (worst-case stuffing; an idle bus). The
         # simulated transports take a frame when it is written (loopback: its send stamp).
-        self._wire_s = {link.name: 0.0 if link.spec.interface in ("virtual", "loopback", "remote") else
+        self._wire_s = {link.name: 0.0 if link.spec.interface in SIMULATED_INTERFACES else
                         sum(1 for ax in self.axes if ax.link is link) * frame_bits(RPDO_BYTES) / link.spec.bitrate
                         for link in self.links.values()}
         self._write_t = 0.0

@@ -34,6 +34,8 @@ BRIDGE_WATCH_MIN_S, BRIDGE_WATCH_MIN_PERIODS = 0.02, 10
 CAN402_PERIOD_RANGE_S = (2.5e-4, 0.005)   # the bridge periods the driver serves (the VFI bound of the sims)
 BITRATES = (125_000, 250_000, 500_000, 800_000, 1_000_000)
 RPDO_BYTES = 6                      # controlword (2) + target position (4)
+# the simulated transports (sim-can takes a frame when it is written): no wire time before a SYNC
+SIMULATED_INTERFACES = ("virtual", "loopback", "remote")
 TPDO1_BYTES = 6                     # statusword (2) + position actual (4)
 TPDO2_BYTES = 4                     # velocity actual (4)
 HEARTBEAT_BYTES = 1
