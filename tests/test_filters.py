@@ -231,3 +231,15 @@ def test_wrong_shape_measurement_raises():
         with pytest.raises(ValueError):
             f.update(z)
     np.testing.assert_array_equal(f.position, 0.0)
+
+
+def test_a_measurement_given_as_a_list_is_taken_like_the_same_array():
+    """``update`` accepts any sequence (a driver may hand over a list): the estimates are the
+    array's to the last bit, from the first sample on."""
+    rng = np.random.default_rng(3)
+    z = np.cumsum(rng.normal(0.0, 1e-4, (50, 3)), axis=0)
+    a, b = VelocityKalman(3, DT), VelocityKalman(3, DT)
+    for zk in z:
+        va, vb = np.array(a.update(zk)), np.array(b.update(zk.tolist()))
+        assert np.array_equal(va, vb)
+    assert b.initialized and np.abs(va).max() > 0.0
