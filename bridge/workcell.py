@@ -1160,7 +1160,7 @@ def _check_can(wc: Workcell, kin_models: dict, err) -> None:
         for b in wc.can.buses:
             n = sum(1 for a in r.device.axes if a.bus == b.name)
             if n and b.interface not in can402.SIMULATED_INTERFACES:
-                wire[b.name] = n * can402.frame_bits(can402.RPDO_BYTES) / b.bitrate
+                wire[b.name] = can402.sync_wire_s(b, n)
         if len(wire) > 1 and max(wire.values()) - min(wire.values()) > limit:
             split = ", ".join(f"{name} {t * 1e3:.3f} ms" for name, t in wire.items())
             err(f"robots[{i}].device.axes", f"robot {r.name!r}'s SYNCs would leave its buses "

@@ -61,7 +61,7 @@ import numpy as np
 from drivers.base import DeviceStatus, OperatingState, SlaveCommand, SlaveDevice, SlaveSnapshot, register
 
 from . import protocol as P
-from .settings import RPDO_BYTES, SIMULATED_INTERFACES, Can402Axis, Can402Settings, CanBus, CanSection, frame_bits
+from .settings import Can402Axis, Can402Settings, CanBus, CanSection, sync_wire_s
 
 SETUP_CYCLE_S = 0.002           # the SYNC interval while walking the drives to OPERATION ENABLED in activate
 _HB_OPERATIONAL = bytes([P.HB_OPERATIONAL])      # the bridge's heartbeat frame's data
@@ -350,14 +350,10 @@ class Can402Slave(SlaveDevice):
         # serves in this process at the simulated instant of the cycle (no wire, no skew)
         self._skew_clock = None if all(link.spec.interface == "virtual" for link in self.links.values()) \
             else time.monotonic
-        # On a real bus (SocketCAN, a USB adapter) the write is not the wire: a bus's SYNC reaches
-        # the drives after the RPDOs queued ahead of it (about 115 us each at 1 Mbit/s), so an arm
-        # with more axes on one bus than the other is split by that much every cycle. Each bus's
-        # SYNC instant is its write plus that wire time (worst-case stuffing; an idle bus). The
-        # simulated transports take a frame when it is written (loopback: its send stamp).
-        self._wire_s = {link.name: 0.0 if link.spec.interface in SIMULATED_INTERFACES else
-                        sum(1 for ax in self.axes if ax.link is link) * frame_bits(RPDO_BYTES) / link.spec.bitrate
-                        for link in self.links.values()}
+        # On a real bus (SocketCAN, a USB adapter) the write is not the wire: an arm with more axes
+        # on one bus than the other is split by the RPDOs queued ahead of each SYNC every cycle.
+        # Each bus's SYNC instant is its write plus that wire time.
+        self._wire_s = {link.name: sync_wire_s(link.spec, len(axes)) for link, axes in self._link_axes}
         self._write_t = 0.0
         self._stamp = 0.0
         self._seq = 0

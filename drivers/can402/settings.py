@@ -181,6 +181,15 @@ def frame_bits(n_bytes: int) -> int:
     return 47 + 8 * n_bytes + (34 + 8 * n_bytes - 1) // 4
 
 
+def sync_wire_s(bus: "CanBus", rpdos: int) -> float:
+    """How long after its write a cycle's SYNC reaches the drives on ``bus``: the ``rpdos`` RPDOs
+    queued ahead of it (worst-case stuffing, an idle bus; about 115 us each at 1 Mbit/s), 0 on the
+    simulated transports (sim-can takes a frame when it is written)."""
+    if bus.interface in SIMULATED_INTERFACES:
+        return 0.0
+    return rpdos * frame_bits(RPDO_BYTES) / bus.bitrate
+
+
 def axis_bits_per_cycle(velocity_pdo: bool) -> int:
     """Bits per cycle per axis: its RPDO and its TPDO(s)."""
     return frame_bits(RPDO_BYTES) + frame_bits(TPDO1_BYTES) + (frame_bits(TPDO2_BYTES) if velocity_pdo else 0)
